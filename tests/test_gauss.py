@@ -440,3 +440,16 @@ def test_pallas_kernel_matches_xla_pass_through_the_interpreter():
         np.testing.assert_allclose(getattr(out, name), getattr(ref, name), atol=5e-6, err_msg=name)
     with pytest.raises(ValueError, match="impl"):
         topology_features(jnp.asarray(arms), impl="cuda")
+
+
+def test_unrolled_kernel_equals_the_looped_kernel_in_the_interpreter():
+    """Unrolling the segment grid (a scheduling choice for Triton) must not change a single value."""
+    from tamarl_jax.topology.kernel import topology_features_kernel
+
+    rng = np.random.default_rng(9)
+    arms = jnp.asarray(np.stack([np.stack([smooth_walk(rng, 6, step=0.4) for _ in range(3)])]), jnp.float32)
+    mask = jnp.ones((1, 3, 5), bool).at[:, 1, 3:].set(False)
+    ref = topology_features_kernel(arms, mask, interpret=True, block=8)
+    out = topology_features_kernel(arms, mask, interpret=True, block=8, unroll=True)
+    for name in ("linking", "writhe", "clearance"):
+        np.testing.assert_allclose(getattr(out, name), getattr(ref, name), atol=1e-6, err_msg=name)

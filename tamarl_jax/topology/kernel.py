@@ -74,7 +74,17 @@ def _distance_sq_row(p1, d1, a, inv_a, a_ok, p3, p4):
     return _g._dot(gap, gap)
 
 
-def _walk(a_ref, b_ref, ma_ref, mb_ref, *, n_seg: int, self_pairs: bool):
+def _loop(lo: int, hi: int, body, carry, unroll: bool):
+    """``fori_loop`` over static bounds, or the same loop unrolled in Python (straight-line code
+    that Triton can schedule across iterations)."""
+    if not unroll:
+        return jax.lax.fori_loop(lo, hi, body, carry)
+    for i in range(lo, hi):
+        carry = body(i, carry)
+    return carry
+
+
+def _walk(a_ref, b_ref, ma_ref, mb_ref, *, n_seg: int, self_pairs: bool, unroll: bool = False):
     """Summed Omega and min squared distance over one arm pair's (or one arm's) segment grid.
 
     a_ref, b_ref: [3 * (S + 1), E] vertex rows (row 3 v + axis); ma_ref, mb_ref: [S, E] masks as
@@ -122,22 +132,22 @@ def _walk(a_ref, b_ref, ma_ref, mb_ref, *, n_seg: int, self_pairs: bool):
             return nre * scale, nim * scale, wraps, jnp.minimum(dist_acc, dist), p4, ub, okb, uc, okc
 
         carry = (one, zero, zero, dist_acc, p3, ua, oka, ud, okd)
-        pre, pim, wraps, dist_acc, *_ = jax.lax.fori_loop(l0, n_seg, l_body, carry)
+        pre, pim, wraps, dist_acc, *_ = _loop(l0, n_seg, l_body, carry, unroll)
         row_omega = -2.0 * (jnp.arctan2(pim, pre) + two_pi * wraps)
         return omega_acc + row_omega, dist_acc
 
     n_k = n_seg - 2 if self_pairs else n_seg
     zeros = jnp.zeros(a_ref.shape[-1:], dtype)
-    return jax.lax.fori_loop(0, max(n_k, 0), k_body, (zeros, zeros + inf))
+    return _loop(0, max(n_k, 0), k_body, (zeros, zeros + inf), unroll)
 
 
-def _grid_kernel(a_ref, b_ref, ma_ref, mb_ref, omega_ref, dist_ref, *, n_seg: int):
+def _grid_kernel(a_ref, b_ref, ma_ref, mb_ref, omega_ref, dist_ref, *, n_seg: int, unroll: bool):
     """Program (i, j, q): arms i and j of environment block q. i < j walks the arm pair, i == j the
     arm's own non-adjacent pairs (writhe, self-clearance); i > j returns at once, unwritten."""
     i, j = pl.program_id(0), pl.program_id(1)
 
     def write(self_pairs):
-        omega, dist = _walk(a_ref, b_ref, ma_ref, mb_ref, n_seg=n_seg, self_pairs=self_pairs)
+        omega, dist = _walk(a_ref, b_ref, ma_ref, mb_ref, n_seg=n_seg, self_pairs=self_pairs, unroll=unroll)
         omega_ref[0, :] = omega
         dist_ref[0, :] = dist
 
@@ -157,7 +167,7 @@ def _rows(c: jax.Array) -> jax.Array:
     return jnp.transpose(c.reshape(e, m, v * 3), (1, 2, 0))
 
 
-def _run_grid(c, m, *, interpret: bool, block: int, num_warps: int | None):
+def _run_grid(c, m, *, interpret: bool, block: int, num_warps: int | None, unroll: bool):
     """c: [E, N, V, 3]; m: [E, N, S] -> (omega, min dist^2), each [E, N, N]; valid for i <= j."""
     e, n, v, _ = c.shape
     n_seg = v - 1
@@ -172,7 +182,7 @@ def _run_grid(c, m, *, interpret: bool, block: int, num_warps: int | None):
     out_spec = pl.BlockSpec((None, None, 1, block), lambda i, j, q: (i, j, 0, q))
     out_shape = jax.ShapeDtypeStruct((n, n, 1, e_pad), c.dtype)
     omega, dist = pl.pallas_call(
-        functools.partial(_grid_kernel, n_seg=n_seg),
+        functools.partial(_grid_kernel, n_seg=n_seg, unroll=unroll),
         grid=(n, n, e_pad // block),
         in_specs=[arm_i, arm_j, mask_i, mask_j],
         out_specs=[out_spec, out_spec],
@@ -185,11 +195,18 @@ def _run_grid(c, m, *, interpret: bool, block: int, num_warps: int | None):
 
 
 def topology_features_kernel(
-    centerlines, mask=None, *, interpret: bool = False, block: int = BLOCK_ENVS, num_warps: int | None = None
+    centerlines,
+    mask=None,
+    *,
+    interpret: bool = False,
+    block: int = BLOCK_ENVS,
+    num_warps: int | None = None,
+    unroll: bool = False,
 ) -> _g.TopologyFeatures:
     """Same result as :func:`topology_features` through the Pallas kernel (GPU, or ``interpret``).
 
-    Accepts any leading batch shape; the batch is flattened onto the kernel's vector lanes. The
+    ``unroll``: walk the segment grid as straight-line code (Python-unrolled loops) instead of
+    loops. Accepts any leading batch shape; the batch is flattened onto the kernel's vector lanes. The
     only work outside the kernel is one transpose to the batch-minor layout and the symmetric
     assembly of its [N, N] outputs. Forward only: its gradient is the XLA pass's (see features).
     """
@@ -202,6 +219,7 @@ def topology_features_kernel(
         interpret=interpret,
         block=block,
         num_warps=num_warps,
+        unroll=unroll,
     )
     upper = jnp.asarray(np.triu(np.ones((n, n), bool), 1))
     diag = np.arange(n)

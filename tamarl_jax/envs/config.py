@@ -8,6 +8,8 @@ Overrides are :class:`EnvConfig` fields. Three accept shorthands: ``scene`` a :c
 dict of its fields (applied to the scenario's scene), ``tasks`` a :class:`TaskGraph` or a task-scenario
 name, ``safety`` a :class:`SafetyConfig`, a dict of its fields or just its mode (``"off"``,
 ``"monitor"``, ``"active"``). Every error is a ``ValueError`` naming the field and the valid choices.
+``obstacle_jitter > 0`` raises the scene's ``obstacle_shift`` to at least ``OBSTACLE_CLIP *
+obstacle_jitter`` (the obstacles become mocap bodies, see :mod:`.scene`).
 
 Rewards (see :mod:`.rewards` for the exact terms): ``reward_*`` coefficients are added, ``penalty_*``
 coefficients subtracted; all must be >= 0. Entanglement *thresholds* define the per-step
@@ -26,6 +28,7 @@ from tamarl_jax.envs.scene_config import SCENARIO_NAMES, SceneConfig, make_scene
 from tamarl_jax.envs.tasks import SCENARIO_TASKS, TaskGraph, make_task_graph
 
 COORDINATORS = ("greedy", "topology", "learned")
+OBSTACLE_CLIP = 4.0  # default scene.obstacle_shift in units of obstacle_jitter (|offset| > 4 std: 0.1%)
 
 
 @dataclass(frozen=True)
@@ -72,6 +75,9 @@ class EnvConfig:
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     # ----------------------------------------------------------------- randomisation hooks (0 = off)
     target_jitter: float = 0.0  # m: std of a per-episode Gaussian offset of every target position
+    # m: std (per axis) of a per-episode Gaussian offset of every static obstacle's position, its length
+    # clipped to scene.obstacle_shift (raised to at least OBSTACLE_CLIP * obstacle_jitter: mocap bodies)
+    obstacle_jitter: float = 0.0
     obs_noise: float = 0.0  # std of Gaussian noise on the continuous observation entries (not the critic's)
     fault_prob: float = 0.0  # per arm and episode: probability of an actuator fault
     fault_gain: float = 0.5  # a faulty arm's commands are scaled by this
@@ -106,7 +112,7 @@ _COEFS = tuple(f.name for f in dataclasses.fields(EnvConfig) if f.name.startswit
 _POSITIVE = ("tip_tolerance", "reach_margin", "fault_gain")
 _OPTIONAL_POSITIVE = ("linking_threshold", "writhe_threshold")
 _NONNEG = ("linking_deadzone", "writhe_deadzone", "collision_margin", "penetration_tolerance",
-           "target_jitter", "obs_noise", "init_bend")  # fmt: skip
+           "target_jitter", "obstacle_jitter", "obs_noise", "init_bend")  # fmt: skip
 _POS_INT = ("steps_per_time_unit", "max_steps", "braid_capacity", "num_initial_states")
 _NONNEG_INT = ("init_settle_steps", "seed")
 _BOOL = ("penalize_monitor_interventions", "refresh_kinematics", "debug")
@@ -182,6 +188,9 @@ def make_env_config(scenario: str | EnvConfig = "simple", **overrides) -> EnvCon
         cfg, safety=dataclasses.replace(cfg.safety, braid_axis_angle=cfg.braid_axis_angle)
     )
     validate(cfg)
+    shift = OBSTACLE_CLIP * cfg.obstacle_jitter
+    if cfg.scene.obstacle_shift < shift:  # jittered obstacles are mocap bodies, and exclusions widen
+        cfg = dataclasses.replace(cfg, scene=dataclasses.replace(cfg.scene, obstacle_shift=shift))
     return cfg
 
 
@@ -263,4 +272,4 @@ def validate(cfg: EnvConfig) -> None:
     hash(cfg)  # static under jit: every field must be hashable
 
 
-__all__ = ["COORDINATORS", "EnvConfig", "default_max_steps", "make_env_config", "validate"]
+__all__ = ["COORDINATORS", "OBSTACLE_CLIP", "EnvConfig", "default_max_steps", "make_env_config", "validate"]

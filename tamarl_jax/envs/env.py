@@ -30,8 +30,9 @@ One control step (``scene.control_dt``, 50 ms by default):
 **Reset cache.** :class:`MultiArmEnv` builds ``num_initial_states`` initial states once, on the host:
 random section commands ``U(-init_bend, init_bend) * limit``, settled for ``init_settle_steps``
 physics steps by MuJoCo's C engine, ``mj_forward``, ``mjx.put_data``, stacked; their topology is
-computed once. ``reset(key)`` draws one of them (a gather), draws the episode's target jitter and
-actuator faults, and runs the built-in coordinator. No ``mjx`` reset ever runs inside ``step``.
+computed once. ``reset(key)`` draws one of them (a gather), draws the episode's target jitter, obstacle
+offsets (mocap poses in ``data``) and actuator faults, and runs the built-in coordinator. No ``mjx``
+reset ever runs inside ``step``.
 
 **Auto-reset semantics (Brax convention).** When a step ends an episode (``done``: every task
 complete, a termination; or ``truncated``: ``max_steps`` reached without that, a time limit) the
@@ -156,6 +157,10 @@ class MultiArmEnv:
         for i in range(n):
             geom_arm[idx.geom_ids[i, idx.segment_mask[i]]] = i
         st.geom_arm = geom_arm
+        st.obstacle_body, st.obstacle_geom = idx.obstacle_body_ids, idx.obstacle_geom_ids
+        st.obstacle_mocap = idx.obstacle_mocap_ids
+        if cfg.obstacle_jitter > 0 and (st.obstacle_mocap < 0).any():
+            raise AssertionError("obstacle_jitter needs movable (mocap) obstacles: scene.obstacle_shift > 0")
         self._reachable = st.reachable.copy()
         self._st = st
         self.obs_layout = observations.obs_layout(n, s, c, t, len(self.type_names))
@@ -313,6 +318,9 @@ class MultiArmEnv:
         target_pos = jnp.asarray(self.index.target_pos)
         if cfg.target_jitter > 0:
             target_pos = target_pos + cfg.target_jitter * jax.random.normal(k_jit, target_pos.shape)
+        obstacle_pos = jnp.asarray(self.index.obstacle_pos)
+        if cfg.obstacle_jitter > 0 and obstacle_pos.shape[0]:  # own stream: other draws stay as they were
+            data, obstacle_pos = self._jitter_obstacles(jax.random.fold_in(k_jit, 1), data, obstacle_pos)
         fault = jnp.zeros((st.num_agents,), bool)
         if cfg.fault_prob > 0:
             fault = jax.random.bernoulli(k_fault, cfg.fault_prob, (st.num_agents,))
@@ -328,6 +336,7 @@ class MultiArmEnv:
             non_generic=jnp.zeros((), bool),
             prev_commands=self.cache_commands[i],
             target_pos=target_pos,
+            obstacle_pos=obstacle_pos,
             fault=fault,
             cache_index=i,
             collision=jnp.zeros((st.num_agents,), bool),
@@ -358,6 +367,26 @@ class MultiArmEnv:
             metrics={k: zero for k in METRICS},
             info=info,
         )
+
+    def _jitter_obstacles(self, key, data, obstacle_pos):
+        """Move every obstacle of the cached ``data`` by a Gaussian offset (length <= obstacle_shift).
+
+        The physics reads the mocap pose; ``xpos``, ``xipos`` and ``geom_xpos`` are moved too (a rigid
+        translation) so that the reset state shows the obstacles where the first ``mjx.step`` puts them.
+        The cached contacts stay those of the nominal scene until then (the env reads contacts only after
+        a step).
+        """
+        st, cap = self._st, self.cfg.scene.obstacle_shift
+        off = self.cfg.obstacle_jitter * jax.random.normal(key, obstacle_pos.shape)
+        norm = jnp.linalg.norm(off, axis=-1, keepdims=True)
+        off = off * jnp.minimum(1.0, cap / jnp.maximum(norm, 1e-12))
+        data = data.replace(
+            mocap_pos=data.mocap_pos.at[st.obstacle_mocap].add(off),
+            xpos=data.xpos.at[st.obstacle_body].add(off),
+            xipos=data.xipos.at[st.obstacle_body].add(off),
+            geom_xpos=data.geom_xpos.at[st.obstacle_geom].add(off),
+        )
+        return data, obstacle_pos + off
 
     # ------------------------------------------------------------------ step
     def step(self, state: EnvState, action: Action) -> EnvState:

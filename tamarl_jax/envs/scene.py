@@ -23,6 +23,11 @@ depends on the load distribution), the joint targets are known exactly for the s
 forward kinematics (:func:`commanded_qpos`), and the extra actuators cost nothing in MJX (an
 actuator force is one multiply-add per DoF); the action stays ``2 * n_sections`` per arm.
 
+Obstacles are fixed world geoms by default. With ``obstacle_shift > 0`` every obstacle body is a mocap
+body: its pose lives in ``data.mocap_pos`` / ``mocap_quat``, per environment, and MJX's kinematics
+places it there in every ``mjx.step`` (the env's ``obstacle_jitter`` moves them per episode); the contact
+exclusions treat such an obstacle as up to ``obstacle_shift`` closer to every arm.
+
 MJX speed choices (shared README section 5), each measured with ``benchmarks/env_physics_probe.py``
 on the 2-core CPU (batch 32, physics steps/s; numbers moved by ~10% with machine load):
 
@@ -97,6 +102,7 @@ class _Static:
     attrs: dict
     seg: tuple[np.ndarray, np.ndarray]  # bounding capsule axis end points
     radius: float  # bounding capsule radius (the geom lies inside it)
+    shift: float = 0.0  # m: how far the geom may be moved at run time (a mocap body when > 0)
 
 
 def _static_geoms(cfg: SceneConfig) -> list[_Static]:
@@ -113,7 +119,7 @@ def _static_geoms(cfg: SceneConfig) -> list[_Static]:
         else:  # sphere, box: the circumscribed sphere
             seg, r = (pos, pos), float(np.linalg.norm(ob.size))
         attrs = dict(type=ob.kind, pos=ob.pos, size=ob.size, zaxis=ob.axis, rgba=(0.45, 0.45, 0.5, 1))
-        out.append(_Static(f"obstacle{j}", attrs, seg, r))
+        out.append(_Static(f"obstacle{j}", attrs, seg, r, cfg.obstacle_shift))
     for i, arm in enumerate(cfg.arm_types):
         base, _ = cfg.mount_frame(i)
         top = base[2] - arm.link_radius - 0.04
@@ -134,12 +140,13 @@ def contact_exclusions(cfg: SceneConfig) -> list[tuple[str, str]]:
     """(static body, link body) pairs that can never touch in any configuration: excluded from MJX.
 
     All of link j lies within ``(j + 1) * link_length + link_radius`` of its arm's base point, so a
-    static geom whose bounding capsule is farther than that from the base point is out of reach.
+    static geom whose bounding capsule is farther than that from the base point is out of reach. A
+    movable obstacle (``obstacle_shift > 0``) counts as that much closer.
     """
     out = []
     for st in _static_geoms(cfg):
         for i, arm in enumerate(cfg.arm_types):
-            gap = _segment_distance(cfg.mount_frame(i)[0], *st.seg) - st.radius
+            gap = _segment_distance(cfg.mount_frame(i)[0], *st.seg) - st.radius - st.shift
             for j in range(arm.n_links):
                 if gap > (j + 1) * arm.link_length + arm.link_radius + 0.005:
                     out.append((f"static_{st.name}", f"arm{i}_link{j}"))
@@ -200,7 +207,7 @@ def build_mjcf(cfg: SceneConfig) -> str:
     ln += [_tag("geom", name="floor", conaffinity=int(on and cfg.floor_contacts), **floor), "</body>"]
     for st in _static_geoms(cfg):
         ln += [
-            _tag("body", False, name=f"static_{st.name}"),
+            _tag("body", False, name=f"static_{st.name}", mocap="true" if st.shift > 0 else None),
             _tag("geom", name=st.name, **st.attrs),
             "</body>",
         ]
@@ -319,6 +326,10 @@ class SceneIndex:
     actuator_qpos_adr: np.ndarray  # [nu] qpos address of each actuator's joint
     target_site_ids: np.ndarray  # [K]
     target_pos: np.ndarray  # [K, 3]
+    obstacle_body_ids: np.ndarray  # [M] body of every SceneConfig obstacle
+    obstacle_geom_ids: np.ndarray  # [M]
+    obstacle_mocap_ids: np.ndarray  # [M] index into data.mocap_pos (-1: fixed, obstacle_shift == 0)
+    obstacle_pos: np.ndarray  # [M, 3] nominal centres (SceneConfig obstacles' pos)
     base_pos: np.ndarray  # [N, 3]
     base_rot: np.ndarray  # [N, 3, 3] columns: inward x, tangential y, arm axis z
     arm_type_names: tuple[str, ...] = struct.field(pytree_node=False, default=())
@@ -375,6 +386,8 @@ def _make_index(m: mujoco.MjModel, cfg: SceneConfig) -> SceneIndex:
     if (act_arm < 0).any() or (cl < 0).any():
         raise AssertionError("scene index incomplete: MJCF names and index out of sync")
     frames = [cfg.mount_frame(i) for i in range(n)]
+    ob_body = [nid(OBJ.mjOBJ_BODY, f"static_obstacle{j}") for j in range(len(cfg.obstacles))]
+    ob_body = np.array(ob_body, np.int32)
     n_links = np.array([a.n_links for a in cfg.arm_types], np.int32)
     return SceneIndex(
         n_links=n_links,
@@ -400,6 +413,10 @@ def _make_index(m: mujoco.MjModel, cfg: SceneConfig) -> SceneIndex:
             [nid(OBJ.mjOBJ_SITE, f"target{k}") for k in range(cfg.num_targets)], np.int32
         ),
         target_pos=cfg.target_positions().astype(np.float32),
+        obstacle_body_ids=ob_body,
+        obstacle_geom_ids=m.body_geomadr[ob_body].astype(np.int32),
+        obstacle_mocap_ids=m.body_mocapid[ob_body].astype(np.int32),
+        obstacle_pos=np.array([ob.pos for ob in cfg.obstacles], np.float32).reshape(-1, 3),
         base_pos=np.stack([f[0] for f in frames]).astype(np.float32),
         base_rot=np.stack([f[1] for f in frames]).astype(np.float32),
         arm_type_names=tuple(a.name for a in cfg.arm_types),
@@ -454,8 +471,10 @@ def commanded_qpos(commands: jnp.ndarray, index: SceneIndex, qpos0: jnp.ndarray)
 
 
 def contact_geoms(cfg: SceneConfig, m: mujoco.MjModel) -> np.ndarray:
-    """Ids of the static geoms that arms may touch (empty when contacts are off)."""
-    ids = [g for g in range(m.ngeom) if m.body_weldid[m.geom_bodyid[g]] == 0 and m.geom_conaffinity[g]]
+    """Ids of the static (world-fixed or mocap) geoms that arms may touch (empty when contacts are off)."""
+    b = m.geom_bodyid
+    static = (m.body_weldid[b] == 0) | (m.body_mocapid[b] >= 0)
+    ids = [g for g in range(m.ngeom) if static[g] and m.geom_conaffinity[g]]
     return np.array(ids if cfg.arm_obstacle_contacts else [], np.int32)
 
 

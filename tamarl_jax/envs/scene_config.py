@@ -4,7 +4,9 @@ Layout (world z up, floor at z = 0): a *casing* (a vertical capsule: a cylinder 
 pressure vessel or an engine nacelle) stands on the origin; K *target* sites sit on its cylindrical
 side, ``target_offset`` outside the surface. Arms stand on fixed mounts (:class:`Mount`: azimuth,
 radius, height, inward tilt) around it; mounts above the floor stand on pedestals. Static *obstacles*
-(posts and a pipe by default) crowd the ring between the arms and the casing.
+(posts and a pipe by default) crowd the ring between the arms and the casing; with ``obstacle_shift >
+0`` they are mocap bodies, so that every environment of a batch can hold them elsewhere (the env's
+``obstacle_jitter``).
 
 Two arm types (heterogeneous agents): ``reacher``, 8 links x 8.5 cm (0.68 m reach), 2 sections, slow
 (servo time constant ~0.13 s, command rate 1.5 rad/s), mounted low and far out; ``nimble``, 7 links x
@@ -126,6 +128,10 @@ class SceneConfig:
     contact_condim: int = 1
     max_contact_points: int | None = None  # None: 2 per arm (deepest kept)
     max_geom_pairs: int | None = None  # None: no broadphase cull (see scene module doc)
+    # m: the farthest any obstacle may be moved from its nominal position at run time (the env's
+    # obstacle_jitter). > 0 makes every obstacle a mocap body (position in the per-environment data) and
+    # widens the obstacles' contact exclusions by it; 0 (default): obstacles are fixed world geoms.
+    obstacle_shift: float = 0.0
     name: str = "custom"
 
     def __post_init__(self):
@@ -138,6 +144,8 @@ class SceneConfig:
                 raise ValueError(f"target height {h} is off the casing's cylindrical side")
         if self.substeps < 1 or self.timestep <= 0:
             raise ValueError("timestep must be positive and substeps >= 1")
+        if not (isinstance(self.obstacle_shift, int | float) and 0 <= self.obstacle_shift < math.inf):
+            raise ValueError(f"obstacle_shift must be a finite number >= 0, got {self.obstacle_shift!r}")
 
     @property
     def num_arms(self) -> int:

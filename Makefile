@@ -9,6 +9,10 @@ ALGO     ?= ta_mappo
 SCENARIO ?= simple
 SEEDS    ?= 3
 ARGS     ?=
+RUN      ?=
+EPISODES ?= 100
+# pip extras of the install; on an NVIDIA machine: make train EXTRAS=dev,gpu (CUDA 13 jax wheels)
+EXTRAS   ?= dev
 
 # JAX's persistent compilation cache lives in the repo's ignored .cache folder, so repeated runs
 # (tests, benchmarks, training) don't recompile. tamarl_jax also sets the CPU XLA flag that MJX
@@ -16,21 +20,25 @@ ARGS     ?=
 export JAX_COMPILATION_CACHE_DIR := $(CURDIR)/.cache/jax
 export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS := 0.5
 
-.PHONY: install train test bench lint clean
+.PHONY: install train eval test bench lint clean
 
 install: $(STAMP)
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	$(BIN)/python -m pip install --quiet -e '.[$(EXTRAS)]'
 	@touch $@
 
+# Trains ALGO on SCENARIO with SEEDS seeds (preset sized for the device); ARGS adds any
+# TrainConfig override, e.g. ARGS="--updates 100 --learner.actor-lr 3e-4 --env max_steps=300".
 train: $(STAMP)
-	@echo "make train ALGO=$(ALGO) SCENARIO=$(SCENARIO): training is not implemented yet." >&2
-	@echo "The training loop, MAPPO and TA-MAPPO arrive with issue #4; today the package holds the" >&2
-	@echo "compiled topology core (issue #2). Run 'make test' or 'make bench' meanwhile." >&2
-	@exit 2
+	$(BIN)/python -m tamarl_jax.train --algo $(ALGO) --scenario $(SCENARIO) --seeds $(SEEDS) $(ARGS)
+
+# Deterministic evaluation of a run folder: make eval RUN=runs/ta_mappo-simple-... [EPISODES=100] [ARGS=--video]
+eval: $(STAMP)
+	@test -n "$(RUN)" || { echo "usage: make eval RUN=runs/<algo>-<scenario>-<time> [EPISODES=100]" >&2; exit 2; }
+	$(BIN)/python -m tamarl_jax.train.eval $(RUN) --episodes $(EPISODES) $(ARGS)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q tests

@@ -1,0 +1,1 @@
+"""Training: the compiled loop, learners' shared pieces, and the run folder."""

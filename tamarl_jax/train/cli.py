@@ -1,0 +1,74 @@
+"""Command line of training runs: ``python -m tamarl_jax.train`` (what ``make train`` calls).
+
+    python -m tamarl_jax.train --algo ta_mappo --scenario simple --seeds 3
+    python -m tamarl_jax.train --algo mappo --updates 50 --learner.actor-lr 3e-4 --env max_steps=200
+    python -m tamarl_jax.train --resume runs/ta_mappo-simple-20261212-120000
+
+``--algo`` and ``--scenario`` pick the preset (:func:`config.preset`, sized for the device); every other
+field of :class:`config.TrainConfig` (``--help`` lists them, with the preset's values) overrides it,
+through tyro. An unknown algorithm or scenario fails before anything is built, listing the valid names.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import tyro
+
+from tamarl_jax.train import config as tc
+
+
+def parse(argv: list[str]) -> tuple[tc.TrainConfig | None, str | None]:
+    """(config, None) for a new run, or (None, run folder) for ``--resume``."""
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--algo", default="ta_mappo")
+    pre.add_argument("--scenario", default="simple")
+    pre.add_argument("--resume", default=None)
+    known, rest = pre.parse_known_args(argv)
+    if known.resume is not None:
+        if rest:
+            raise SystemExit(
+                f"--resume continues a run with its saved config; drop the other arguments {rest}"
+            )
+        return None, known.resume
+    try:
+        default = tc.preset(known.algo, known.scenario)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+    rest = _env_pairs(rest)
+    cfg = tyro.cli(tc.TrainConfig, default=default, args=rest, prog="python -m tamarl_jax.train")
+    try:
+        return tc.validate(cfg), None
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+
+
+def _env_pairs(args: list[str]) -> list[str]:
+    """Accept ``--env key=value key=value`` (friendlier than tyro's dict syntax ``--env key value``)."""
+    out, i = [], 0
+    while i < len(args):
+        a = args[i]
+        out.append(a)
+        i += 1
+        if a == "--env":
+            while i < len(args) and not args[i].startswith("--"):
+                k, sep, v = args[i].partition("=")
+                out += [k, v] if sep else [args[i]]
+                i += 1
+    return out
+
+
+def main(argv: list[str] | None = None) -> dict:
+    from tamarl_jax.train.trainer import train_run
+
+    cfg, resume = parse(sys.argv[1:] if argv is None else argv)
+    summary = train_run(cfg, resume=resume)
+    print(json.dumps({k: v for k, v in summary.items() if k != "metrics"}, indent=1))
+    for k, v in summary["metrics"].items():
+        print(
+            f"{k:>16}: {v['mean']:8.2f} +- {v['std']:.2f}  "
+            f"(per seed {', '.join(f'{x:.2f}' for x in v['per_seed'])})"
+        )
+    return summary

@@ -1,0 +1,155 @@
+"""Training configuration: one typed dataclass, presets per algorithm and scenario, clear errors.
+
+The algorithm name selects a preset (learner hyperparameters plus the environment settings the study
+pairs with it: the safety layer ``active`` for topology-aware variants, ``monitor`` for baselines;
+the ``learned`` coordinator where hierarchical control is on, the fixed ``greedy`` one elsewhere).
+The device selects the size: a small configuration that finishes on a laptop CPU in minutes, and a
+GPU-sized one. Every field can then be overridden from the command line (:mod:`.cli`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import jax
+
+from tamarl_jax.envs.scene_config import SCENARIO_NAMES
+from tamarl_jax.train.mappo import MAPPOConfig
+
+# Algorithms of the study that this codebase trains, and those that are not built yet.
+ALGORITHMS = ("mappo", "ta_mappo")
+PLANNED = {
+    "happo": "not built yet",
+    "masac": "issue #5",
+    "maddpg": "issue #5",
+    "ta_masac": "issue #5",
+    "ta_maddpg": "issue #5",
+    "facmac": "not built yet",
+    "maac": "not built yet",
+    "qddpg": "not built yet",
+    "rrt_greedy": "not built yet",
+}
+SAFETY_MODES = ("off", "monitor", "active")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    algo: str = "ta_mappo"
+    scenario: str = "simple"
+    seeds: int = 3  # independent seeds trained together (vmap; sharded over devices)
+    seed: int = 0  # base seed: seed k of the run uses jax.random.fold_in(key(seed), k)
+    num_envs: int = 16  # parallel environments per seed (the study's "training batch" is 128)
+    rollout_steps: int = 32  # control steps per environment between updates
+    updates: int = 30  # updates in the whole run (rounded up to whole chunks)
+    updates_per_chunk: int = 10  # updates per compiled call; logs / checkpoints / progress between
+    eval_episodes: int = 16  # deterministic evaluation episodes per seed at the end
+    checkpoint_every: int = 1  # chunks between checkpoints (the last chunk is always saved)
+    safety: str = "monitor"  # the environment's safety mode (presets: active for TA variants)
+    env: dict[str, str] = field(default_factory=dict)  # EnvConfig overrides, e.g. {"max_steps": "200"}
+    learner: MAPPOConfig = field(default_factory=MAPPOConfig)
+    seed_devices: int | None = None  # devices the seeds are split over (None: as many as divide both)
+    # Minibatch groups of the environment batch (None: the data-parallel device count). Minibatches
+    # are drawn within each group, so a run with the same groups gives the same numbers on 1 or n devices.
+    data_shards: int | None = None
+    run_root: str = "runs"
+    video: bool = False  # render one evaluation episode of seed 0 into the run folder
+    progress: bool = True
+
+    @property
+    def num_chunks(self) -> int:
+        return -(-self.updates // self.updates_per_chunk)
+
+    @property
+    def total_updates(self) -> int:
+        return self.num_chunks * self.updates_per_chunk
+
+    @property
+    def env_steps_per_update(self) -> int:
+        return self.num_envs * self.rollout_steps
+
+
+def check_algo(algo: str) -> None:
+    if algo in ALGORITHMS:
+        return
+    if algo in PLANNED:
+        raise ValueError(
+            f"algorithm {algo!r} is not available yet ({PLANNED[algo]}); available: {list(ALGORITHMS)}"
+        )
+    raise ValueError(
+        f"unknown algorithm {algo!r}; available: {list(ALGORITHMS)} (planned: {sorted(PLANNED)})"
+    )
+
+
+def check_scenario(scenario: str) -> None:
+    if scenario not in SCENARIO_NAMES:
+        raise ValueError(f"unknown scenario {scenario!r}; valid names: {list(SCENARIO_NAMES)}")
+
+
+def on_gpu() -> bool:
+    return jax.default_backend() in ("gpu", "cuda", "rocm")
+
+
+def preset(algo: str, scenario: str = "simple", gpu: bool | None = None) -> TrainConfig:
+    """The default configuration of ``algo`` on ``scenario`` for this device (or ``gpu``)."""
+    check_algo(algo)
+    check_scenario(scenario)
+    gpu = on_gpu() if gpu is None else gpu
+    ta = algo.startswith("ta_")
+    learner = MAPPOConfig(topology=ta, dual_pool=ta, hierarchy=ta)
+    size = (
+        dict(num_envs=1024, rollout_steps=64, updates=200, updates_per_chunk=10, eval_episodes=256)
+        if gpu
+        else {}
+    )
+    return TrainConfig(
+        algo=algo, scenario=scenario, safety="active" if ta else "monitor", learner=learner, **size
+    )
+
+
+def validate(cfg: TrainConfig) -> TrainConfig:
+    """Raise a clear ValueError for a bad configuration; return it unchanged otherwise."""
+    check_algo(cfg.algo)
+    check_scenario(cfg.scenario)
+    for name in (
+        "seeds",
+        "num_envs",
+        "rollout_steps",
+        "updates",
+        "updates_per_chunk",
+        "eval_episodes",
+        "checkpoint_every",
+    ):
+        if getattr(cfg, name) < 1:
+            raise ValueError(f"{name} must be >= 1, got {getattr(cfg, name)}")
+    if cfg.safety not in SAFETY_MODES:
+        raise ValueError(f"safety must be one of {SAFETY_MODES}, got {cfg.safety!r}")
+    if "coordinator" in cfg.env or "safety" in cfg.env:
+        raise ValueError("set the coordinator through learner.hierarchy and the safety mode through --safety")
+    return cfg
+
+
+def env_overrides(cfg: TrainConfig) -> dict:
+    """EnvConfig overrides of a training config: the preset's safety mode and coordinator, and the
+    ``env`` strings parsed as Python literals where they are ones (``"200"`` -> 200)."""
+    import ast
+
+    out = {}
+    for k, v in cfg.env.items():
+        try:
+            out[k] = ast.literal_eval(v)
+        except (ValueError, SyntaxError):
+            out[k] = v
+    out["safety"] = cfg.safety
+    out["coordinator"] = "learned" if cfg.learner.hierarchy else "greedy"
+    return out
+
+
+def to_dict(cfg: TrainConfig) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def from_dict(d: dict) -> TrainConfig:
+    """Inverse of :func:`to_dict` (JSON turns tuples into lists: they are turned back)."""
+    learner = {k: tuple(v) if isinstance(v, list) else v for k, v in d["learner"].items()}
+    return TrainConfig(**{**d, "learner": MAPPOConfig(**learner)})

@@ -1,0 +1,204 @@
+"""The thin Python driver around the compiled loop: run folder, chunks, progress, checkpoints, evaluation.
+
+    summary = train_run(preset("ta_mappo", "simple"))       # -> runs/ta_mappo-simple-<time>/
+    summary = train_run(cfg, resume="runs/ta_mappo-simple-...")
+
+Per chunk (``updates_per_chunk`` compiled updates of every seed at once): metrics are written to
+``metrics.jsonl`` and TensorBoard first, then the whole runner state (learner, environments, keys) is
+checkpointed, so that a crash loses at most the chunk in flight and ``resume`` continues exactly where
+the run stopped: the same numbers as an uninterrupted run. At the end: deterministic evaluation of
+every seed (:mod:`.evaluate`), ``summary.json`` (the study's columns, mean and std over seeds) and
+``curves.png``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from tamarl_jax.envs.env import make_env
+from tamarl_jax.train import config as tc
+from tamarl_jax.train.checkpoint import Checkpointer
+from tamarl_jax.train.evaluate import episode_table_sums, make_evaluate
+from tamarl_jax.train.loop import EPISODE_KEYS, make_mesh, make_train, study_metrics
+from tamarl_jax.train.mappo import make_mappo
+from tamarl_jax.train.plots import plot_learning_curves
+from tamarl_jax.train.run_dir import MetricsLog, make_run_dir, write_json_atomic
+
+SUMMARY_KEYS = (
+    "ent_pct",
+    "safint_pct",
+    "succ_pct",
+    "idle_pct",
+    "collision_pct",
+    "return",
+    "makespan",
+    "tasks_completed",
+)
+SUM_KEYS = (*EPISODE_KEYS, "episodes", "success_makespan")
+
+
+def build(cfg: tc.TrainConfig, devices=None):
+    """(env, learner, loop, mesh) of a validated config."""
+    tc.validate(cfg)
+    env = make_env(cfg.scenario, **tc.env_overrides(cfg))
+    mesh = make_mesh(cfg.seeds, cfg.num_envs, devices, cfg.seed_devices)
+    data_shards = cfg.data_shards or mesh.shape["data"]
+    if data_shards % mesh.shape["data"]:
+        raise ValueError(f"data_shards={data_shards} must be a multiple of {mesh.shape['data']} data devices")
+    learner = make_mappo(cfg.learner, env, cfg.num_envs, data_shards)
+    return env, learner, make_train(env, learner, cfg.num_envs, cfg.rollout_steps), mesh
+
+
+def seed_keys(cfg: tc.TrainConfig) -> jax.Array:
+    base = jax.random.key(cfg.seed)
+    return jax.vmap(lambda i: jax.random.fold_in(base, i))(np.arange(cfg.seeds))
+
+
+class Compiled:
+    """The jitted, seed-vmapped init / chunk / evaluation of one configuration on one mesh."""
+
+    def __init__(self, cfg: tc.TrainConfig, devices=None):
+        self.cfg = cfg
+        self.env, self.learner, self.loop, self.mesh = build(cfg, devices)
+        shape = jax.eval_shape(jax.vmap(self.loop.init), seed_keys(cfg))
+        self.shardings = self.loop.shardings(shape, self.mesh)
+        # lax.map, not vmap: a seed-batched orthogonal initialisation becomes one batched LAPACK QR,
+        # whose FFI kernel fans out on the CPU thread pool it already runs on and deadlocks on a
+        # 2-core machine (seen with jax 0.10.2: every thread waiting). Per-seed QRs run inline.
+        self.init = jax.jit(lambda k: jax.lax.map(self.loop.init, k), out_shardings=self.shardings)
+        run = lambda r: self.loop.run(r, cfg.updates_per_chunk)
+        self.chunk = jax.jit(
+            jax.vmap(run),
+            in_shardings=(self.shardings,),
+            out_shardings=(self.shardings, None),
+            donate_argnums=0,
+        )
+        ev = make_evaluate(self.env, self.learner, cfg.eval_episodes)
+        self.evaluate = jax.jit(jax.vmap(ev))
+        self.like = shape
+
+
+def _host(tree):
+    return jax.tree.map(np.asarray, jax.device_get(tree))
+
+
+def chunk_record(cfg: tc.TrainConfig, metrics: dict, num_agents: int, wall: float) -> dict:
+    """One metrics.jsonl row from a chunk's stacked per-update metrics ``{k: [S, U]}``: episode
+    statistics as ratios of the chunk's sums, learner losses as the chunk's means; one value per seed."""
+    m = _host(metrics)
+    sums = {k: m[k].sum(axis=1) for k in SUM_KEYS}
+    row = {f"train/{k}": v for k, v in study_metrics(sums, num_agents).items()}
+    for k, v in m.items():
+        if k not in sums and k != "nonfinite":
+            row[f"learn/{k}"] = v.mean(axis=1)
+    row["train/nonfinite"] = m["nonfinite"].sum(axis=1)
+    row["time/chunk_s"] = wall
+    row["time/env_steps_per_s"] = cfg.seeds * cfg.updates_per_chunk * cfg.env_steps_per_update / wall
+    return row
+
+
+def summarize(per_seed: dict) -> dict:
+    """{column: {"mean", "std", "per_seed"}} over seeds (std with ddof=0; NaN-free columns only)."""
+    out = {}
+    for k in SUMMARY_KEYS:
+        v = np.asarray(per_seed[k], np.float64)
+        out[k] = dict(mean=float(np.mean(v)), std=float(np.std(v)), per_seed=[float(x) for x in v])
+    return out
+
+
+def _progress(total: int, initial: int, enabled: bool):
+    from tqdm.auto import tqdm
+
+    return tqdm(
+        total=total, initial=initial, unit="step", unit_scale=True, disable=not enabled, dynamic_ncols=True
+    )
+
+
+def train_run(
+    cfg: tc.TrainConfig,
+    resume: str | Path | None = None,
+    run_dir: str | Path | None = None,
+    devices=None,
+    stop_after: int | None = None,
+) -> dict | None:
+    """Train ``cfg`` (or continue the run in ``resume``) and return the evaluation summary.
+
+    ``stop_after``: stop (as if killed) after that many chunks of this call, before evaluation, and
+    return None: what the resume tests use to interrupt a run at a checkpoint.
+    """
+    if resume is not None:
+        run = Path(resume)
+        saved = json.loads((run / "config.json").read_text())
+        cfg = tc.validate(tc.from_dict(saved))
+    else:
+        cfg = tc.validate(cfg)
+        run = Path(run_dir) if run_dir is not None else make_run_dir(cfg.run_root, cfg.algo, cfg.scenario)
+        run.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(run / "config.json", tc.to_dict(cfg))
+    c = Compiled(cfg, devices)
+    n = c.env.num_agents
+    steps_per_chunk = cfg.updates_per_chunk * cfg.env_steps_per_update  # per seed
+    ckpt = Checkpointer(run)
+    start_chunk, runner = 0, None
+    if resume is not None and ckpt.latest_step() is not None:
+        runner, meta = ckpt.restore(None, c.like)
+        runner = jax.device_put(runner, c.shardings)
+        start_chunk = int(meta["chunk"]) + 1
+    if runner is None:
+        runner = c.init(seed_keys(cfg))
+    log = MetricsLog(run, resume_step=start_chunk * steps_per_chunk if resume is not None else None)
+    total = cfg.num_chunks * steps_per_chunk * cfg.seeds
+    bar = _progress(total, start_chunk * steps_per_chunk * cfg.seeds, cfg.progress)
+    try:
+        for chunk in range(start_chunk, cfg.num_chunks):
+            t0 = time.perf_counter()
+            runner, metrics = c.chunk(runner)
+            jax.block_until_ready(metrics)
+            row = chunk_record(cfg, metrics, n, time.perf_counter() - t0)
+            step = (chunk + 1) * steps_per_chunk
+            if np.any(row["train/nonfinite"] > 0):
+                raise FloatingPointError(
+                    f"non-finite obs or rewards in chunk {chunk} (per seed {row['train/nonfinite']}); "
+                    "rerun with --env debug=True to locate them"
+                )
+            log.write(step, row)
+            if (chunk + 1) % cfg.checkpoint_every == 0 or chunk + 1 == cfg.num_chunks:
+                ckpt.save(step, runner, dict(chunk=chunk, env_steps=step, time=time.time()))
+            bar.update(cfg.seeds * steps_per_chunk)
+            done_here = chunk + 1 - start_chunk
+            if stop_after is not None and done_here >= stop_after and chunk + 1 < cfg.num_chunks:
+                return None
+            fmt = lambda k, row=row: "-" if np.all(np.isnan(row[k])) else f"{np.nanmean(row[k]):.3g}"
+            bar.set_postfix(
+                ret=fmt("train/return"),
+                succ=fmt("train/succ_pct"),
+                ent=fmt("train/ent_pct"),
+                sps=f"{row['time/env_steps_per_s']:.3g}",
+            )
+        bar.close()
+        key = jax.random.fold_in(jax.random.key(cfg.seed), 10_000)
+        per_ep = _host(c.evaluate(runner.learner, jax.random.split(key, cfg.seeds)))
+        per_seed = study_metrics(episode_table_sums(per_ep), n)
+        summary = dict(
+            algo=cfg.algo,
+            scenario=cfg.scenario,
+            seeds=cfg.seeds,
+            eval_episodes=cfg.eval_episodes,
+            env_steps_per_seed=cfg.num_chunks * steps_per_chunk,
+            device=str(jax.devices()[0].device_kind),
+            metrics=summarize(per_seed),
+        )
+        write_json_atomic(run / "summary.json", summary)
+        log.write(cfg.num_chunks * steps_per_chunk, {f"eval/{k}": per_seed[k] for k in SUMMARY_KEYS})
+    finally:
+        bar.close()
+        log.close()
+        ckpt.close()
+    plot_learning_curves(run)
+    summary["run_dir"] = str(run)
+    return summary

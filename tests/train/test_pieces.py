@@ -1,0 +1,130 @@
+"""The learners' small pure pieces against independent references: GAE, running statistics, the buffer,
+configuration errors."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tamarl_jax.train import buffer as buf
+from tamarl_jax.train import config as tc
+from tamarl_jax.train.cli import parse
+from tamarl_jax.train.mappo import MAPPOConfig, mappo_config
+from tamarl_jax.train.normalize import denormalize, init_stats, normalize, update_stats
+from tamarl_jax.train.returns import gae
+
+
+def gae_reference(r, v, nv, done, trunc, gamma, lam):
+    """Float64 loop over time: termination zeroes the bootstrap, either end cuts the trace."""
+    t_len = len(r)
+    adv = np.zeros_like(r, np.float64)
+    nxt = 0.0
+    for t in reversed(range(t_len)):
+        delta = r[t] + gamma * (0.0 if done[t] else nv[t]) - v[t]
+        nxt = delta + (0.0 if (done[t] or trunc[t]) else gamma * lam * nxt)
+        adv[t] = nxt
+    return adv, adv + v
+
+
+def test_gae_matches_a_float64_loop_with_terminations_and_truncations():
+    rng = np.random.default_rng(0)
+    t_len, e = 40, 6
+    r, v, nv = (rng.normal(size=(t_len, e)) for _ in range(3))
+    done = rng.random((t_len, e)) < 0.08
+    trunc = (rng.random((t_len, e)) < 0.08) & ~done
+    adv, ret = gae(*(jnp.asarray(x, jnp.float32) for x in (r, v, nv)), done, trunc, 0.97, 0.9)
+    for j in range(e):
+        ra, rr = gae_reference(r[:, j], v[:, j], nv[:, j], done[:, j], trunc[:, j], 0.97, 0.9)
+        np.testing.assert_allclose(adv[:, j], ra, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(ret[:, j], rr, rtol=1e-5, atol=1e-5)
+
+
+def test_truncation_bootstraps_and_termination_does_not():
+    """One step, reward 0, next value 5: truncated keeps gamma * 5, terminated gives 0."""
+    z = jnp.zeros((1, 1))
+    nv = jnp.full((1, 1), 5.0)
+    adv_trunc, _ = gae(z, z, nv, jnp.array([[False]]), jnp.array([[True]]), 0.9, 0.95)
+    adv_done, _ = gae(z, z, nv, jnp.array([[True]]), jnp.array([[False]]), 0.9, 0.95)
+    assert float(adv_trunc[0, 0]) == pytest.approx(4.5)
+    assert float(adv_done[0, 0]) == 0.0
+
+
+def test_running_stats_equal_the_batch_statistics_of_everything_seen():
+    rng = np.random.default_rng(1)
+    parts = [rng.normal(3.0, 2.0, size=(n, 4)) for n in (5, 17, 1, 40)]
+    s = init_stats((4,))
+    for p in parts:
+        s = update_stats(s, jnp.asarray(p, jnp.float32))
+    allx = np.concatenate(parts)
+    np.testing.assert_allclose(s.mean, allx.mean(0), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(s.var, allx.var(0), rtol=1e-3)
+    x = jnp.asarray(allx[:3], jnp.float32)
+    np.testing.assert_allclose(denormalize(s, normalize(s, x)), x, rtol=1e-5, atol=1e-5)
+
+
+def test_buffer_writes_selected_rows_in_order_and_wraps_around():
+    b = buf.init_buffer({"x": jnp.zeros(()), "y": jnp.zeros((2,), jnp.int32)}, capacity=5)
+    rows = {"x": jnp.arange(4.0), "y": jnp.stack([jnp.arange(4)] * 2, 1).astype(jnp.int32)}
+    b = buf.add(b, rows, jnp.array([True, False, True, True]))
+    assert int(b.size) == 3 and int(b.position) == 3
+    np.testing.assert_array_equal(b.items["x"][:3], [0.0, 2.0, 3.0])
+    b = buf.add(b, {"x": jnp.arange(10.0, 14.0), "y": jnp.zeros((4, 2), jnp.int32)})
+    # 3 + 4 rows in 5 slots: slots 3, 4 then 0, 1 are overwritten in order
+    np.testing.assert_array_equal(b.items["x"], [12.0, 13.0, 3.0, 10.0, 11.0])
+    assert int(b.size) == 5 and int(b.position) == 2
+    # more selected rows than capacity: the last `capacity` survive, as with sequential writes
+    b = buf.add(b, {"x": jnp.arange(100.0, 108.0), "y": jnp.zeros((8, 2), jnp.int32)})
+    assert sorted(np.asarray(b.items["x"]).tolist()) == [103.0, 104.0, 105.0, 106.0, 107.0]
+
+
+def test_buffer_samples_only_written_slots_and_flags_an_empty_buffer():
+    b = buf.init_buffer({"x": jnp.zeros(())}, capacity=100)
+    _, ok = buf.sample(b, jax.random.key(0), 8)
+    assert not np.any(ok)
+    b = buf.add(b, {"x": jnp.arange(1.0, 4.0)})
+    items, ok = buf.sample(b, jax.random.key(1), 2000)
+    assert np.all(ok)
+    assert set(np.asarray(items["x"]).tolist()) == {1.0, 2.0, 3.0}
+    with pytest.raises(ValueError, match="capacity"):
+        buf.init_buffer({"x": jnp.zeros(())}, 0)
+
+
+def test_bad_configurations_fail_at_once_naming_the_valid_choices():
+    with pytest.raises(ValueError, match="available: \\['mappo', 'ta_mappo'\\]"):
+        tc.preset("mapo")
+    with pytest.raises(ValueError, match="not available yet.*issue #5"):
+        tc.preset("masac")
+    with pytest.raises(ValueError, match="valid names: \\['simple', 'medium', 'complex'\\]"):
+        tc.preset("mappo", "huge")
+    with pytest.raises(ValueError, match="num_envs must be >= 1"):
+        tc.validate(dataclasses.replace(tc.preset("mappo", gpu=False), num_envs=0))
+    with pytest.raises(ValueError, match="safety must be one of"):
+        tc.validate(dataclasses.replace(tc.preset("mappo", gpu=False), safety="on"))
+    with pytest.raises(ValueError, match="coordinator through learner.hierarchy"):
+        tc.validate(dataclasses.replace(tc.preset("mappo", gpu=False), env={"coordinator": "greedy"}))
+    with pytest.raises(ValueError, match="dual_pool .* needs topology"):
+        MAPPOConfig(dual_pool=True, topology=False)
+    with pytest.raises(ValueError, match="unknown MAPPOConfig field"):
+        mappo_config(learning_rate=1.0)
+
+
+def test_cli_errors_and_presets():
+    with pytest.raises(SystemExit, match="unknown algorithm 'foo'"):
+        parse(["--algo", "foo"])
+    with pytest.raises(SystemExit, match="unknown scenario"):
+        parse(["--algo", "mappo", "--scenario", "tiny"])
+    cfg, resume = parse(["--algo", "mappo", "--seeds", "2", "--env", "max_steps=50", "obs_noise=0.01"])
+    assert resume is None and cfg.algo == "mappo" and cfg.seeds == 2
+    assert cfg.env == {"max_steps": "50", "obs_noise": "0.01"}
+    assert tc.env_overrides(cfg)["max_steps"] == 50 and tc.env_overrides(cfg)["safety"] == "monitor"
+    assert not cfg.learner.topology and not cfg.learner.hierarchy
+    cfg, _ = parse(["--algo", "ta_mappo", "--learner.topo-coef", "0.25"])
+    assert cfg.safety == "active" and cfg.learner.topology and cfg.learner.dual_pool and cfg.learner.hierarchy
+    assert cfg.learner.topo_coef == 0.25 and tc.env_overrides(cfg)["coordinator"] == "learned"
+    assert tc.from_dict(tc.to_dict(cfg)) == cfg
+    with pytest.raises(SystemExit, match="--resume continues"):
+        parse(["--resume", "runs/x", "--seeds", "2"])

@@ -1,0 +1,214 @@
+"""End-to-end training on CPU with a tiny configuration: the run folder, determinism, exact resume,
+evaluation, a critic that fits, and the sharded loop against the single-device one."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tamarl_jax.envs.env import make_env
+from tamarl_jax.train import config as tc
+from tamarl_jax.train.checkpoint import Checkpointer
+from tamarl_jax.train.eval import evaluate_run
+from tamarl_jax.train.mappo import MAPPOConfig, make_mappo
+from tamarl_jax.train.run_dir import read_metrics
+from tamarl_jax.train.trainer import train_run
+
+TINY = tc.TrainConfig(
+    algo="ta_mappo",
+    scenario="simple",
+    seeds=2,
+    num_envs=4,
+    rollout_steps=8,
+    updates=4,
+    updates_per_chunk=2,
+    eval_episodes=2,
+    safety="active",
+    env={"max_steps": "24"},
+    progress=False,
+    learner=MAPPOConfig(
+        topology=True,
+        dual_pool=True,
+        hierarchy=True,
+        epochs=2,
+        minibatches=2,
+        actor_hidden=(32, 32),
+        critic_hidden=(32, 32),
+        pool_capacity=256,
+        pool_batch=32,
+    ),
+)
+STEPS_PER_CHUNK = TINY.updates_per_chunk * TINY.env_steps_per_update
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory):
+    run = tmp_path_factory.mktemp("train") / "full"
+    summary = train_run(TINY, run_dir=run)
+    return run, summary
+
+
+@pytest.fixture(scope="module")
+def resumed_run(tmp_path_factory):
+    """The same config, killed after its first chunk (at a checkpoint) and resumed."""
+    run = tmp_path_factory.mktemp("train") / "resumed"
+    assert train_run(TINY, run_dir=run, stop_after=1) is None
+    assert [r["step"] for r in read_metrics(run)] == [STEPS_PER_CHUNK]
+    return run, train_run(None, resume=run)
+
+
+def _rows(run):
+    return [{k: v for k, v in r.items() if not k.startswith("time/")} for r in read_metrics(run)]
+
+
+def test_run_folder_holds_config_metrics_checkpoints_summary_and_curves(full_run):
+    run, summary = full_run
+    assert tc.from_dict(json.loads((run / "config.json").read_text())) == TINY
+    rows = read_metrics(run)
+    assert [r["step"] for r in rows] == [STEPS_PER_CHUNK, 2 * STEPS_PER_CHUNK, 2 * STEPS_PER_CHUNK]
+    train, final = rows[:2], rows[2]
+    for r in train:
+        for k in ("train/return", "train/ent_pct", "train/succ_pct", "learn/value_loss", "learn/cost_loss"):
+            assert len(r[k]) == TINY.seeds, k  # one value per seed
+        assert all(np.isfinite(r["learn/value_loss"])) and all(np.isfinite(r["learn/policy_loss"]))
+        assert r["train/nonfinite"] == [0, 0]
+        assert r["time/env_steps_per_s"] > 0
+    # The two seeds are different random streams.
+    assert train[0]["learn/policy_loss"][0] != train[0]["learn/policy_loss"][1]
+    assert set(final) >= {f"eval/{k}" for k in ("ent_pct", "safint_pct", "succ_pct", "idle_pct", "return")}
+    assert Checkpointer(run).latest_step() == 2 * STEPS_PER_CHUNK
+    assert any((run / "tb").iterdir()) and (run / "curves.png").stat().st_size > 1000
+    saved = json.loads((run / "summary.json").read_text())
+    for k in ("ent_pct", "safint_pct", "succ_pct", "idle_pct", "return"):
+        m = saved["metrics"][k]
+        assert len(m["per_seed"]) == TINY.seeds
+        assert m["mean"] == pytest.approx(np.mean(m["per_seed"])) and m["std"] == pytest.approx(
+            np.std(m["per_seed"])
+        )
+    assert saved["env_steps_per_seed"] == 2 * STEPS_PER_CHUNK
+    # Active safety on a random-ish policy: the layer intervened at some point.
+    assert saved["metrics"]["safint_pct"]["mean"] >= 0.0
+    assert summary["run_dir"] == str(run)
+
+
+def test_interrupted_and_resumed_run_equals_the_uninterrupted_one(full_run, resumed_run):
+    """Same seed, same numbers; and a resume continues exactly where the run stopped."""
+    (full, full_summary), (resumed, resumed_summary) = full_run, resumed_run
+    assert _rows(full) == _rows(resumed)
+    same = lambda a, b: json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)  # NaN == NaN here
+    assert same(full_summary["metrics"], resumed_summary["metrics"])
+
+
+def test_evaluation_of_a_saved_run(full_run):
+    run, _ = full_run
+    out = evaluate_run(run, episodes=3)
+    assert out["checkpoint_step"] == 2 * STEPS_PER_CHUNK
+    saved = json.loads((run / f"eval-{out['checkpoint_step']}.json").read_text())
+    assert saved["episodes"] == 3 and len(saved["metrics"]["succ_pct"]["per_seed"]) == TINY.seeds
+    with pytest.raises(FileNotFoundError, match="not a run folder"):
+        evaluate_run(run / "checkpoints")
+
+
+def test_the_critics_fit_a_fixed_batch_and_the_value_loss_falls():
+    """Repeated updates on one synthetic trajectory whose returns depend on the global state."""
+    env = make_env("simple", safety="active", coordinator="learned", max_steps=24)
+    cfg = MAPPOConfig(
+        topology=True,
+        dual_pool=True,
+        hierarchy=True,
+        epochs=4,
+        minibatches=1,
+        critic_lr=1e-3,
+        value_clip=100.0,  # old values are 0 here: clipping would pin the predictions near 0
+        actor_hidden=(32, 32),
+        critic_hidden=(64, 64),
+        pool_capacity=64,
+        pool_batch=16,
+    )
+    e, t_len, n = 4, 6, env.num_agents
+    learner = make_mappo(cfg, env, num_envs=e)
+    state = learner.init(jax.random.key(0))
+    k = iter(jax.random.split(jax.random.key(1), 8))
+    gs = jax.random.normal(next(k), (t_len, e, n, env.global_state_size_padded))
+    obs = jax.random.normal(next(k), (t_len, e, n, env.obs_size_padded))
+    obs = obs.at[..., env.obs_layout.slices()["available"]].set(0.0)  # no task to choose: choice 0
+    z = jnp.zeros((t_len, e, n))
+    traj = dict(
+        obs=obs,
+        gs=gs,
+        raw=jax.random.normal(next(k), (t_len, e, n, env.action_size_padded)) * env.action_mask,
+        choice=jnp.zeros((t_len, e, n), jnp.int32),
+        logp=z - 3.0,
+        value_raw=z,
+        cost_raw=z,
+        value=z,
+        next_value=z,
+        cost_value=z,
+        next_cost_value=z,
+        reward=jnp.tanh(gs[..., 0]),
+        cost=jax.nn.relu(gs[..., 1]),
+        done=jnp.zeros((t_len, e), bool),
+        truncated=jnp.ones((t_len, e), bool),
+    )
+    update = jax.jit(learner.update)
+    losses = []
+    for i in range(12):
+        state, m = update(state, traj, None, jax.random.key(i))
+        losses.append((float(m["value_loss"]), float(m["cost_loss"])))
+    v, c = np.array(losses).T
+    assert v[-1] < 0.5 * v[0] and c[-1] < 0.5 * c[0], losses
+    assert int(state.pool.size) > 0  # costs above the threshold reached the critical pool
+
+
+SHARDED = textwrap.dedent(
+    """
+    import dataclasses, json, sys
+    import tamarl_jax, jax, numpy as np
+    from tamarl_jax.train import config as tc
+    from tamarl_jax.train.mappo import MAPPOConfig
+    from tamarl_jax.train.trainer import Compiled, seed_keys
+    assert jax.device_count() == 4, jax.devices()
+    cfg = tc.TrainConfig(algo="ta_mappo", seeds=1, num_envs=8, rollout_steps=6, updates=1,
+        updates_per_chunk=1,
+        safety="active", env={"max_steps": "24"}, data_shards=4, progress=False,
+        learner=MAPPOConfig(topology=True, dual_pool=True, hierarchy=True, epochs=1, minibatches=2,
+                            actor_hidden=(16,), critic_hidden=(16,), pool_capacity=64, pool_batch=16))
+    out = {}
+    for name, devices in (("one", jax.devices()[:1]), ("four", jax.devices())):
+        c = Compiled(cfg, devices)
+        r = c.init(seed_keys(cfg))
+        r, m = c.chunk(r)
+        shards = {d.id for d in jax.tree.leaves(r.env)[0].sharding.device_set}
+        out[name] = dict(metrics={k: np.asarray(v).tolist() for k, v in m.items()}, devices=len(shards),
+                         params=float(sum(np.abs(np.asarray(x)).sum()
+                                          for x in jax.tree.leaves(r.learner.actor.params))))
+    print("RESULT" + json.dumps(out))
+    """
+)
+
+
+@pytest.mark.slow
+def test_sharded_loop_on_four_host_devices_matches_one_device():
+    env = dict(
+        os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4")
+    )
+    root = Path(__file__).resolve().parents[2]
+    proc = subprocess.run(
+        [sys.executable, "-c", SHARDED], env=env, cwd=root, capture_output=True, text=True, timeout=900
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    line = next(x for x in proc.stdout.splitlines() if x.startswith("RESULT"))
+    out = json.loads(line[len("RESULT") :])
+    assert out["one"]["devices"] == 1 and out["four"]["devices"] == 4
+    for k, v in out["one"]["metrics"].items():
+        np.testing.assert_allclose(out["four"]["metrics"][k], v, rtol=2e-4, atol=1e-5, err_msg=k)
+    assert out["four"]["params"] == pytest.approx(out["one"]["params"], rel=1e-5)

@@ -400,3 +400,13 @@ def test_plot_learning_curves(tmp_path):
     assert custom.read_bytes()[:4] == b"\x89PNG" and _leftovers(tmp_path) == []
     with pytest.raises(KeyError, match="sps"):
         plot_learning_curves(tmp_path, keys=["nope"])
+
+
+def test_zero_size_leaves_round_trip(tmp_path):
+    """MJX data of a contact-free model holds zero-size arrays, which orbax refuses to write."""
+    state = {"empty": jnp.zeros((0, 3)), "ids": jnp.zeros((2, 0), jnp.int32), "x": jnp.arange(3.0)}
+    with Checkpointer(tmp_path) as ckpt:
+        ckpt.save(1, state, {})
+        back, _ = ckpt.restore(None, jax.eval_shape(lambda: state))
+    assert back["empty"].shape == (0, 3) and back["ids"].dtype == jnp.int32
+    np.testing.assert_array_equal(back["x"], state["x"])

@@ -1,0 +1,118 @@
+"""Reproduce a table of the TA-MARL study with the learners that exist: one training run per row.
+
+    python experiments/tables.py main --scenarios simple complex --seeds 3
+    python experiments/tables.py ablation --scenarios complex --seeds 3 -- --updates 400
+    python experiments/tables.py main --algos mappo ta_mappo --scenarios simple -- --num-envs 64
+
+Arguments after ``--`` go to every run's config (the same syntax as ``make train ARGS=...``). Each row
+is a full run folder under ``runs/`` (resumable, with checkpoints and curves); the table is printed
+and written, with the command, device and git commit, to ``experiments/results/<table>-<time>.md``
+and ``.json``.
+
+How the study's tables are read here (see ../shared/README.md of the project brief):
+
+- Baselines run the safety layer in ``monitor`` mode (they report would-be interventions as
+  Saf.Int.), TA variants in ``active`` mode; the presets do this.
+- Ablation rows switch one TA-MAPPO component off at a time. The study's row named
+  "Topology-Aware" (three check marks) is the model *without* topology awareness; "Safety
+  Replacement" is "Action Safety Avoidance", "Hierarchical Control" is "Heterogeneous Control".
+  Without topology awareness there is no cost critic, so the dual pool (which feeds it) is off too.
+- Idle (%) is the share of arm-steps idle while work is pending (docs/environment.md).
+
+Only MAPPO and TA-MAPPO are trainable today; the other algorithms of the main table (HAPPO, MASAC,
+FACMAC, MAAC, MADDPG, QDDPG, the TA-MASAC / TA-MADDPG variants, RRT*+Greedy) are refused by the
+config with the issue that will bring them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+# isort: off
+import tamarl_jax  # noqa: F401  (the XLA CPU flag, before jax)
+
+# isort: on
+import jax
+
+from tamarl_jax.train.cli import parse
+from tamarl_jax.train.run_dir import atomic_open, write_json_atomic
+from tamarl_jax.train.trainer import train_run
+
+COLUMNS = (("ent_pct", "Ent.(%)"), ("safint_pct", "Saf.Int.(%)"), ("succ_pct", "Succ.(%)"),
+           ("idle_pct", "Idle(%)"), ("return", "return"))  # fmt: skip
+ABLATION = {  # row -> (algo, extra CLI arguments)
+    "TA-MAPPO (full)": ("ta_mappo", []),
+    "without topology awareness": ("ta_mappo", ["--learner.no-topology", "--learner.no-dual-pool"]),
+    "without dual experience pool": ("ta_mappo", ["--learner.no-dual-pool"]),
+    "without safety replacement": ("ta_mappo", ["--safety", "monitor"]),
+    "without hierarchical control": ("ta_mappo", ["--learner.no-hierarchy"]),
+    "base MAPPO": ("mappo", []),
+}
+
+
+def rows_of(table: str, algos: list[str]) -> dict[str, tuple[str, list[str]]]:
+    if table == "ablation":
+        return ABLATION
+    return {a: (a, []) for a in algos}
+
+
+def _commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              check=True).stdout.strip()  # fmt: skip
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def markdown(results: list[dict]) -> str:
+    head = "| scenario | row | " + " | ".join(c for _, c in COLUMNS) + " | env steps / seed | seeds |"
+    lines = [head, "|" + " --- |" * (len(COLUMNS) + 4)]
+    for r in results:
+        m = r["summary"]["metrics"]
+        cells = [f"{m[k]['mean']:.1f} +- {m[k]['std']:.1f}" for k, _ in COLUMNS]
+        lines.append(f"| {r['scenario']} | {r['row']} | " + " | ".join(cells)
+                     + f" | {r['summary']['env_steps_per_seed']} | {r['summary']['seeds']} |")  # fmt: skip
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else argv
+    extra = argv[argv.index("--") + 1 :] if "--" in argv else []
+    own = argv[: argv.index("--")] if "--" in argv else argv
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("table", choices=("main", "ablation"))
+    ap.add_argument("--algos", nargs="+", default=["mappo", "ta_mappo"])
+    ap.add_argument("--scenarios", nargs="+", default=["simple", "medium", "complex"])
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--out", default="experiments/results")
+    args = ap.parse_args(own)
+    rows = rows_of(args.table, args.algos)
+    configs = []  # validate every row before the first run starts
+    for scenario in args.scenarios:
+        for name, (algo, flags) in rows.items():
+            cli = ["--algo", algo, "--scenario", scenario, "--seeds", str(args.seeds), *flags, *extra]
+            cfg, _ = parse(cli)
+            configs.append((scenario, name, cfg))
+    results = []
+    for scenario, name, cfg in configs:
+        print(f"# {args.table}: {scenario} / {name}", flush=True)
+        results.append(dict(scenario=scenario, row=name, summary=train_run(cfg)))
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    meta = dict(command="python experiments/tables.py " + " ".join(argv), device=jax.devices()[0].device_kind,
+                commit=_commit(), date=stamp)  # fmt: skip
+    table = markdown(results)
+    with atomic_open(out / f"{args.table}-{stamp}.md") as f:
+        f.write(f"<!-- {json.dumps(meta)} -->\n\n{table}\n")
+    write_json_atomic(out / f"{args.table}-{stamp}.json", dict(meta=meta, results=results))
+    print(table)
+
+
+if __name__ == "__main__":
+    main()

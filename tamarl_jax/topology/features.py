@@ -1,15 +1,15 @@
 """``topology_features``: one entry point over the exact implementations.
 
-``impl="xla"`` (the default everywhere for now) runs :func:`gauss.topology_features_xla`.
-``impl="kernel"`` runs the Pallas GPU kernel (:mod:`tamarl_jax.topology.kernel`) for the forward
-pass, with the XLA pass's gradient through a ``custom_vjp`` so that it stays differentiable. Both
-give the same numbers up to float rounding (tested through Pallas' CPU interpreter).
+``impl="xla"`` runs :func:`gauss.topology_features_xla`. ``impl="kernel"`` runs the Pallas GPU
+kernel (:mod:`tamarl_jax.topology.kernel`) for the forward pass, with the XLA pass's gradient
+through a ``custom_vjp`` so that it stays differentiable. Both give the same numbers up to float
+rounding (tested through Pallas' CPU interpreter here, and on an H100: max difference 1.2e-7 in
+linking, 3e-8 in writhe, 0 in clearance over 1000 ten-arm scenes).
 
-Why "auto" does not pick the kernel yet: the kernel's current one-launch grid version was written
-after this session's GPU time ran out, so it has been checked only through the interpreter, not
-compiled by Triton on a GPU (its predecessor, which gathered arm pairs in XLA, compiled, matched
-the XLA pass to 1e-7 and ran in 2.2 ms against 3.8 ms; see benchmarks/RESULTS.md). Once a GPU run
-confirms it, "auto" should select it on GPU.
+``impl="auto"`` picks the kernel on a GPU backend and XLA elsewhere: on one H100 (jax 0.11.2) the
+kernel took 1.60 ms against XLA's 3.52 ms for 10 arms x 12 segments x 16k environments, 0.52 against
+0.72 ms for 4 arms (benchmarks/RESULTS.md). It was compiled by Triton only with jax 0.11.2, the
+device's version; the project pins 0.10.2, whose Pallas front end the interpreter tests exercise.
 """
 
 from __future__ import annotations
@@ -45,14 +45,14 @@ def topology_features(centerlines, mask=None, impl: str = "auto") -> TopologyFea
     centerlines [..., N, S+1, 3] (see :class:`TopologyFeatures`), in one fused pass.
 
     ``mask`` [..., N, S] marks valid segments (arms with fewer segments padded to S); padding
-    contributes exactly 0. ``impl``: ``"auto"`` (today: XLA on every backend, see the module
+    contributes exactly 0. ``impl``: ``"auto"`` (the kernel on a GPU, XLA elsewhere; see the module
     docstring), ``"xla"``, ``"kernel"`` (GPU only) or ``"interpret"`` (the kernel through Pallas'
     CPU interpreter: slow, for tests).
     """
     if impl not in IMPLS:
         raise ValueError(f"impl must be one of {IMPLS}, got {impl!r}")
     if impl == "auto":
-        impl = "xla"
+        impl = "kernel" if jax.default_backend() == "gpu" else "xla"
     if impl == "xla":
         return topology_features_xla(centerlines, mask)
     if impl == "interpret":

@@ -128,3 +128,24 @@ def test_cli_errors_and_presets():
     assert tc.from_dict(tc.to_dict(cfg)) == cfg
     with pytest.raises(SystemExit, match="--resume continues"):
         parse(["--resume", "runs/x", "--seeds", "2"])
+
+
+def test_ablation_rows_switch_off_one_component_each():
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "experiments"))
+    from tables import rows_of
+
+    got = {}
+    for name, (algo, flags) in rows_of("ablation", []).items():
+        cfg, _ = parse(["--algo", algo, *flags])
+        got[name] = (cfg.safety, cfg.learner.topology, cfg.learner.dual_pool, cfg.learner.hierarchy)
+    assert got == {
+        "TA-MAPPO (full)": ("active", True, True, True),
+        "without topology awareness": ("active", False, False, True),
+        "without dual experience pool": ("active", True, False, True),
+        "without safety replacement": ("monitor", True, True, True),
+        "without hierarchical control": ("active", True, True, False),
+        "base MAPPO": ("monitor", False, False, False),
+    }

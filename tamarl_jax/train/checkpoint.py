@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
-from tamarl_jax.train.run_dir import to_jsonable
+from tamarl_jax.train.run_dir import fsync_dir, to_jsonable
 
 CHECKPOINT_DIR = "checkpoints"
 LAYOUT_FORMAT = 1
@@ -170,13 +170,7 @@ def _fsync_tree(folder: Path) -> None:
                 os.fsync(fd)
             finally:
                 os.close(fd)
-        fd = os.open(dirpath, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        except OSError:
-            pass
-        finally:
-            os.close(fd)
+        fsync_dir(Path(dirpath))
 
 
 # --------------------------------------------------------------------------------------------------

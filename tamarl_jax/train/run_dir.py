@@ -44,7 +44,7 @@ TB_DIR = "tb"
 # Atomic files and JSON
 
 
-def _fsync_dir(folder: Path) -> None:
+def fsync_dir(folder: Path) -> None:
     """Make a rename in ``folder`` durable (POSIX); silently skipped where folders can't be opened."""
     try:
         fd = os.open(folder, os.O_RDONLY)
@@ -81,7 +81,7 @@ def atomic_open(path: str | os.PathLike, mode: str = "w") -> Iterator[IO[Any]]:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
-    _fsync_dir(path.parent)
+    fsync_dir(path.parent)
 
 
 def _finite_or_none(x: float) -> float | None:

@@ -95,8 +95,6 @@ def test_run_folder_holds_config_metrics_checkpoints_summary_and_curves(full_run
             np.std(m["per_seed"])
         )
     assert saved["env_steps_per_seed"] == 2 * STEPS_PER_CHUNK
-    # Active safety on a random-ish policy: the layer intervened at some point.
-    assert saved["metrics"]["safint_pct"]["mean"] >= 0.0
     assert summary["run_dir"] == str(run)
 
 

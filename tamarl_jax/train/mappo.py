@@ -207,7 +207,9 @@ def make_mappo(cfg: MAPPOConfig, env: MultiArmEnv, num_envs: int, data_shards: i
         return mean, log_std, logits
 
     def logp_entropy(actor_params, obs_n, raw_obs, raw_cmd, choice):
-        mean, log_std, logits = dist(actor_params, obs_n, raw_obs)
+        return logp_entropy_of(*dist(actor_params, obs_n, raw_obs), raw_cmd, choice)
+
+    def logp_entropy_of(mean, log_std, logits, raw_cmd, choice):
         logp = _gauss_logp(raw_cmd, mean, log_std, act_mask)
         ent = jnp.broadcast_to(_gauss_entropy(log_std, act_mask), logp.shape)
         coord_ent = jnp.zeros_like(logp)
@@ -256,7 +258,8 @@ def make_mappo(cfg: MAPPOConfig, env: MultiArmEnv, num_envs: int, data_shards: i
         )
 
     def policy(state: MAPPOState, env_state, key, deterministic: bool = False):
-        obs_n, _ = prep(state, env_state.obs, env_state.global_state)
+        """(action, raw commands, choice, (normalised global state, distribution)) for ``env_state``."""
+        obs_n, gs_n = prep(state, env_state.obs, env_state.global_state)
         mean, log_std, logits = dist(state.actor.params, obs_n, env_state.obs)
         k1, k2 = jax.random.split(key)
         raw = mean if deterministic else mean + jnp.exp(log_std) * jax.random.normal(k1, mean.shape)
@@ -266,12 +269,12 @@ def make_mappo(cfg: MAPPOConfig, env: MultiArmEnv, num_envs: int, data_shards: i
         else:
             choice = jnp.zeros(raw.shape[:-1], jnp.int32)
         action = Action(commands=jnp.clip(raw, -1.0, 1.0), assign=(choice - 1).astype(jnp.int32))
-        return action, raw, choice.astype(jnp.int32)
+        return action, raw, choice.astype(jnp.int32), (gs_n, (mean, log_std, logits))
 
     def act(state: MAPPOState, env_state, key):
-        action, raw, choice = policy(state, env_state, key)
-        obs_n, gs_n = prep(state, env_state.obs, env_state.global_state)
-        logp, _, _ = logp_entropy(state.actor.params, obs_n, env_state.obs, raw, choice)
+        # One actor forward pass per step: the log-probability comes from the sampling distribution.
+        action, raw, choice, (gs_n, d) = policy(state, env_state, key)
+        logp, _, _ = logp_entropy_of(*d, raw, choice)
         v, cv = values(state.critic.params, gs_n)
         return action, dict(raw=raw, choice=choice, logp=logp, value_raw=v, cost_raw=cv)
 

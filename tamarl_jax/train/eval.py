@@ -19,10 +19,10 @@ import numpy as np
 
 from tamarl_jax.train import config as tc
 from tamarl_jax.train.checkpoint import Checkpointer
-from tamarl_jax.train.evaluate import episode_table_sums, make_evaluate
+from tamarl_jax.train.evaluate import episode_table_sums
 from tamarl_jax.train.loop import study_metrics
 from tamarl_jax.train.run_dir import write_json_atomic
-from tamarl_jax.train.trainer import Compiled, summarize
+from tamarl_jax.train.trainer import Compiled, compiled, summarize
 
 
 def _episode_qpos(c: Compiled, learner_state, key, deterministic: bool) -> np.ndarray:
@@ -50,16 +50,13 @@ def evaluate_run(
     if not (run / "config.json").exists():
         raise FileNotFoundError(f"{run} is not a run folder (no config.json)")
     cfg = tc.from_dict(json.loads((run / "config.json").read_text()))
-    import dataclasses
-
-    cfg = dataclasses.replace(cfg, eval_episodes=episodes)
-    c = Compiled(cfg)
+    c = compiled(cfg)  # the training process's programs where this runs in it (tests, notebooks)
     with Checkpointer(run) as ckpt:
         step = ckpt.latest_step()
         if step is None:
             raise FileNotFoundError(f"no checkpoint in {run / 'checkpoints'}: nothing to evaluate")
         runner, _ = ckpt.restore(step, c.like)
-    ev = jax.jit(jax.vmap(make_evaluate(c.env, c.learner, episodes, deterministic)))
+    ev = c.evaluator(episodes, deterministic)
     key = jax.random.fold_in(jax.random.key(cfg.seed), 20_000)
     per_ep = jax.tree.map(np.asarray, ev(runner.learner, jax.random.split(key, cfg.seeds)))
     per_seed = study_metrics(episode_table_sums(per_ep), c.env.num_agents)

@@ -78,9 +78,42 @@ class Compiled:
             out_shardings=(self.shardings, None),
             donate_argnums=0,
         )
-        ev = make_evaluate(self.env, self.learner, cfg.eval_episodes)
-        self.evaluate = jax.jit(jax.vmap(ev))
+        self._evaluators = {}
+        self.evaluate = self.evaluator(cfg.eval_episodes)
         self.like = shape
+
+    def evaluator(self, episodes: int, deterministic: bool = True):
+        """The jitted, seed-vmapped evaluation over ``episodes`` episodes (one program per setting)."""
+        key = (episodes, deterministic)
+        if key not in self._evaluators:
+            ev = make_evaluate(self.env, self.learner, episodes, deterministic)
+            self._evaluators[key] = jax.jit(jax.vmap(ev))
+        return self._evaluators[key]
+
+
+_COMPILED: dict = {}
+_COMPILED_KEEP = 4  # configurations kept per process (each holds its compiled programs)
+# Fields that do not change what is compiled.
+_NOT_COMPILED = ("run_root", "progress", "video", "seed", "updates", "eval_episodes", "checkpoint_every")
+
+
+def compiled(cfg: tc.TrainConfig, devices=None) -> Compiled:
+    """The :class:`Compiled` of ``cfg`` on ``devices``, built once per process: a resumed run, a
+    notebook's or a table's repeated runs of one configuration compile once (jit's cache is tied to
+    the function objects, so a fresh ``Compiled`` would trace and compile everything again)."""
+    d = tc.to_dict(cfg)
+    for k in _NOT_COMPILED:
+        d.pop(k)
+    ids = tuple(x.id for x in (jax.devices() if devices is None else devices))
+    key = (json.dumps(d, sort_keys=True, default=str), ids)
+    if key not in _COMPILED:
+        while len(_COMPILED) >= _COMPILED_KEEP:
+            _COMPILED.pop(next(iter(_COMPILED)))
+        _COMPILED[key] = Compiled(cfg, devices)
+    c = _COMPILED[key]
+    c.cfg = cfg
+    c.evaluate = c.evaluator(cfg.eval_episodes)
+    return c
 
 
 def _host(tree):
@@ -140,7 +173,7 @@ def train_run(
         run = Path(run_dir) if run_dir is not None else make_run_dir(cfg.run_root, cfg.algo, cfg.scenario)
         run.mkdir(parents=True, exist_ok=True)
         write_json_atomic(run / "config.json", tc.to_dict(cfg))
-    c = Compiled(cfg, devices)
+    c = compiled(cfg, devices)
     n = c.env.num_agents
     steps_per_chunk = cfg.updates_per_chunk * cfg.env_steps_per_update  # per seed
     ckpt = Checkpointer(run)

@@ -27,7 +27,7 @@ TINY = tc.TrainConfig(
     algo="ta_mappo",
     scenario="simple",
     seeds=2,
-    num_envs=4,
+    num_envs=8,
     rollout_steps=8,
     updates=4,
     updates_per_chunk=2,
@@ -35,6 +35,9 @@ TINY = tc.TrainConfig(
     safety="active",
     env={"max_steps": "24"},
     progress=False,
+    # Four minibatch groups on any device count, so that the sharded run below (4 devices) draws the
+    # same minibatches as this one-device run.
+    data_shards=4,
     learner=MAPPOConfig(
         topology=True,
         dual_pool=True,
@@ -108,10 +111,12 @@ def test_interrupted_and_resumed_run_equals_the_uninterrupted_one(full_run, resu
 
 def test_evaluation_of_a_saved_run(full_run):
     run, _ = full_run
-    out = evaluate_run(run, episodes=3)
+    # The training run's episode count: evaluate_run reuses the programs train_run compiled.
+    out = evaluate_run(run, episodes=TINY.eval_episodes)
     assert out["checkpoint_step"] == 2 * STEPS_PER_CHUNK
     saved = json.loads((run / f"eval-{out['checkpoint_step']}.json").read_text())
-    assert saved["episodes"] == 3 and len(saved["metrics"]["succ_pct"]["per_seed"]) == TINY.seeds
+    assert saved["episodes"] == TINY.eval_episodes
+    assert len(saved["metrics"]["succ_pct"]["per_seed"]) == TINY.seeds
     with pytest.raises(FileNotFoundError, match="not a run folder"):
         evaluate_run(run / "checkpoints")
 
@@ -169,44 +174,41 @@ def test_the_critics_fit_a_fixed_batch_and_the_value_loss_falls():
 
 SHARDED = textwrap.dedent(
     """
-    import dataclasses, json, sys
-    import tamarl_jax, jax, numpy as np
+    import json, sys
+    import tamarl_jax, jax
     from tamarl_jax.train import config as tc
-    from tamarl_jax.train.mappo import MAPPOConfig
-    from tamarl_jax.train.trainer import Compiled, seed_keys
+    from tamarl_jax.train.trainer import compiled, train_run
     assert jax.device_count() == 4, jax.devices()
-    cfg = tc.TrainConfig(algo="ta_mappo", seeds=1, num_envs=8, rollout_steps=6, updates=1,
-        updates_per_chunk=1,
-        safety="active", env={"max_steps": "24"}, data_shards=4, progress=False,
-        learner=MAPPOConfig(topology=True, dual_pool=True, hierarchy=True, epochs=1, minibatches=2,
-                            actor_hidden=(16,), critic_hidden=(16,), pool_capacity=64, pool_batch=16))
-    out = {}
-    for name, devices in (("one", jax.devices()[:1]), ("four", jax.devices())):
-        c = Compiled(cfg, devices)
-        r = c.init(seed_keys(cfg))
-        r, m = c.chunk(r)
-        shards = {d.id for d in jax.tree.leaves(r.env)[0].sharding.device_set}
-        out[name] = dict(metrics={k: np.asarray(v).tolist() for k, v in m.items()}, devices=len(shards),
-                         params=float(sum(np.abs(np.asarray(x)).sum()
-                                          for x in jax.tree.leaves(r.learner.actor.params))))
-    print("RESULT" + json.dumps(out))
+    cfg = tc.from_dict(json.load(open(sys.argv[1])))
+    assert train_run(cfg, run_dir=sys.argv[2], stop_after=1) is None
+    mesh = compiled(cfg).mesh
+    print("RESULT" + json.dumps(dict(mesh.shape)))
     """
 )
 
 
 @pytest.mark.slow
-def test_sharded_loop_on_four_host_devices_matches_one_device():
+def test_sharded_loop_on_four_host_devices_matches_one_device(full_run, tmp_path):
+    """The first chunk of the tiny run on 4 forced host devices (2 seeds x 2 data shards) gives the
+    one-device run's metrics (losses, gradient norms, episode statistics) up to float tolerance."""
+    run, _ = full_run
     env = dict(
         os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4")
     )
     root = Path(__file__).resolve().parents[2]
     proc = subprocess.run(
-        [sys.executable, "-c", SHARDED], env=env, cwd=root, capture_output=True, text=True, timeout=900
+        [sys.executable, "-c", SHARDED, str(run / "config.json"), str(tmp_path / "sharded")],
+        env=env,
+        cwd=root,
+        capture_output=True,
+        text=True,
+        timeout=900,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     line = next(x for x in proc.stdout.splitlines() if x.startswith("RESULT"))
-    out = json.loads(line[len("RESULT") :])
-    assert out["one"]["devices"] == 1 and out["four"]["devices"] == 4
-    for k, v in out["one"]["metrics"].items():
-        np.testing.assert_allclose(out["four"]["metrics"][k], v, rtol=2e-4, atol=1e-5, err_msg=k)
-    assert out["four"]["params"] == pytest.approx(out["one"]["params"], rel=1e-5)
+    assert json.loads(line[len("RESULT") :]) == {"seed": 2, "data": 2}
+    (one,), (four,) = _rows(run)[:1], _rows(tmp_path / "sharded")
+    assert set(one) == set(four)
+    for k, v in one.items():
+        np.testing.assert_allclose(np.asarray(four[k], float), np.asarray(v, float), rtol=2e-4, atol=1e-5,
+                                   err_msg=k)  # fmt: skip

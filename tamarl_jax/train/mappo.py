@@ -4,7 +4,10 @@ MAPPO (Yu et al. 2022, "The surprising effectiveness of PPO in cooperative multi
 
 - actors shared within an arm type (the observation carries the agent id and arm type one-hots), a
   diagonal Gaussian over the arm's section commands (padding commands of shorter arms masked out of
-  log-probabilities and entropies), state-independent log-std per arm type;
+  log-probabilities and entropies), state-independent log-std per arm type; or, with
+  ``action_dist="categorical"``, one categorical choice among the C action entries (for peer worlds
+  with discrete actions, e.g. JaxMARL's MPE through :mod:`tamarl_jax.adapters.jaxmarl`; the choice
+  travels as a one-hot ``Action.commands`` row);
 - one centralised critic on each agent's *agent-specific global state* (``EnvState.global_state``);
 - value normalisation (running mean / variance of the returns), observation normalisation, Huber
   value loss with value clipping, clipped ratio, entropy bonus, gradient-norm clipping, epochs and
@@ -85,6 +88,9 @@ class MAPPOConfig:
     value_norm: bool = True
     obs_norm: bool = True
     reward: str = "agent"  # "agent": each arm's own reward; "team": the team reward for every arm
+    # "gaussian": diagonal Gaussian over continuous commands (our arms); "categorical": one discrete
+    # choice among the C entries, sent as a one-hot command row (discrete peer envs: JaxMARL's MPE)
+    action_dist: str = "gaussian"
     # --- TA component 1: topology awareness
     topology: bool = False
     topo_coef: float = 0.5  # weight of the cost advantage subtracted from the policy's advantage
@@ -105,6 +111,8 @@ class MAPPOConfig:
     def __post_init__(self):
         if self.reward not in ("agent", "team"):
             raise ValueError(f"reward must be 'agent' or 'team', got {self.reward!r}")
+        if self.action_dist not in ("gaussian", "categorical"):
+            raise ValueError(f"action_dist must be 'gaussian' or 'categorical', got {self.action_dist!r}")
         if self.epochs < 1 or self.minibatches < 1:
             raise ValueError(f"epochs and minibatches must be >= 1, got {self.epochs}, {self.minibatches}")
         if not 0.0 <= self.pool_mix < 1.0:
@@ -150,6 +158,11 @@ def _masked_logits(logits, allowed):
     return jnp.where(allowed, logits, -1e9)
 
 
+def _categorical_entropy(log_probs):
+    """Entropy of a categorical from its log-probabilities; masked choices (<= -1e8) contribute 0."""
+    return -jnp.sum(jnp.where(log_probs > -1e8, jnp.exp(log_probs) * log_probs, 0.0), axis=-1)
+
+
 def make_mappo(cfg: MAPPOConfig, env: MultiArmEnv, num_envs: int, data_shards: int = 1) -> Learner:
     """The MAPPO / TA-MAPPO learner for ``env`` with ``num_envs`` environments per seed, their batch
     split over ``data_shards`` devices (minibatches are drawn within each device's share)."""
@@ -161,6 +174,12 @@ def make_mappo(cfg: MAPPOConfig, env: MultiArmEnv, num_envs: int, data_shards: i
         raise ValueError(
             f"hierarchy=True needs the environment's coordinator 'learned', got {env.cfg.coordinator!r}"
         )
+    # An environment may say which distribution its actions need (the JaxMARL adapter does; our arms,
+    # which don't, take continuous commands).
+    needed = getattr(env, "action_dist", "gaussian")
+    if cfg.action_dist != needed:
+        raise ValueError(f"this environment's actions need action_dist={needed!r}, got {cfg.action_dist!r}")
+    categorical = cfg.action_dist == "categorical"
     if num_envs % (data_shards * cfg.minibatches):
         raise ValueError(
             f"num_envs={num_envs} must be a multiple of data_shards x minibatches "
@@ -199,8 +218,12 @@ def make_mappo(cfg: MAPPOConfig, env: MultiArmEnv, num_envs: int, data_shards: i
         return jnp.concatenate([jnp.ones(avail.shape[:-1] + (1,), bool), avail], axis=-1)
 
     def dist(actor_params, obs_n, raw_obs):
+        """(Gaussian mean [.., N, C] or masked action logits, log-std [N, C] or None, coordinator logits)."""
         mean = select_by_type([actor_net.apply(p, obs_n) for p in actor_params["types"]], agent_type)
-        log_std = actor_params["log_std"][agent_type]  # [N, C]
+        if categorical:
+            mean, log_std = _masked_logits(mean, act_mask), None
+        else:
+            log_std = actor_params["log_std"][agent_type]  # [N, C]
         logits = None
         if cfg.hierarchy:
             logits = _masked_logits(coord_net.apply(actor_params["coord"], obs_n), allowed_choices(raw_obs))
@@ -210,13 +233,18 @@ def make_mappo(cfg: MAPPOConfig, env: MultiArmEnv, num_envs: int, data_shards: i
         return logp_entropy_of(*dist(actor_params, obs_n, raw_obs), raw_cmd, choice)
 
     def logp_entropy_of(mean, log_std, logits, raw_cmd, choice):
-        logp = _gauss_logp(raw_cmd, mean, log_std, act_mask)
-        ent = jnp.broadcast_to(_gauss_entropy(log_std, act_mask), logp.shape)
+        if categorical:  # raw_cmd is the one-hot of the chosen entry
+            lsm_a = jax.nn.log_softmax(mean)
+            logp = jnp.sum(raw_cmd * lsm_a, axis=-1)
+            ent = _categorical_entropy(lsm_a)
+        else:
+            logp = _gauss_logp(raw_cmd, mean, log_std, act_mask)
+            ent = jnp.broadcast_to(_gauss_entropy(log_std, act_mask), logp.shape)
         coord_ent = jnp.zeros_like(logp)
         if cfg.hierarchy:
             lsm = jax.nn.log_softmax(logits)
             logp = logp + jnp.take_along_axis(lsm, choice[..., None], axis=-1)[..., 0]
-            coord_ent = -jnp.sum(jnp.where(lsm > -1e8, jnp.exp(lsm) * lsm, 0.0), axis=-1)
+            coord_ent = _categorical_entropy(lsm)
         return logp, ent, coord_ent
 
     def values(critic_params, gs_n):
@@ -234,10 +262,9 @@ def make_mappo(cfg: MAPPOConfig, env: MultiArmEnv, num_envs: int, data_shards: i
     def init(key) -> MAPPOState:
         ks = jax.random.split(key, len(types) + 3)
         dummy_o, dummy_g = jnp.zeros((1, n, o_size)), jnp.zeros((1, n, g_size))
-        actor = {
-            "types": [actor_net.init(ks[i], dummy_o) for i in range(len(types))],
-            "log_std": jnp.full((len(types), c), cfg.log_std_init, jnp.float32),
-        }
+        actor = {"types": [actor_net.init(ks[i], dummy_o) for i in range(len(types))]}
+        if not categorical:
+            actor["log_std"] = jnp.full((len(types), c), cfg.log_std_init, jnp.float32)
         if cfg.hierarchy:
             actor["coord"] = coord_net.init(ks[-3], dummy_o)
         critic = {"value": value_net.init(ks[-2], dummy_g)}
@@ -262,7 +289,11 @@ def make_mappo(cfg: MAPPOConfig, env: MultiArmEnv, num_envs: int, data_shards: i
         obs_n, gs_n = prep(state, env_state.obs, env_state.global_state)
         mean, log_std, logits = dist(state.actor.params, obs_n, env_state.obs)
         k1, k2 = jax.random.split(key)
-        raw = mean if deterministic else mean + jnp.exp(log_std) * jax.random.normal(k1, mean.shape)
+        if categorical:
+            pick = jnp.argmax(mean, -1) if deterministic else jax.random.categorical(k1, mean)
+            raw = jax.nn.one_hot(pick, c, dtype=mean.dtype)
+        else:
+            raw = mean if deterministic else mean + jnp.exp(log_std) * jax.random.normal(k1, mean.shape)
         raw = jnp.where(act_mask, raw, 0.0)
         if cfg.hierarchy:
             choice = jnp.argmax(logits, -1) if deterministic else jax.random.categorical(k2, logits)
@@ -438,8 +469,9 @@ def make_mappo(cfg: MAPPOConfig, env: MultiArmEnv, num_envs: int, data_shards: i
             cost_mean=jnp.mean(traj["cost"]),
             cost_return_mean=jnp.mean(cost_ret),
             pool_size=(pool.size if pool is not None else jnp.zeros((), jnp.int32)).astype(jnp.float32),
-            action_std=jnp.mean(jnp.exp(actor.params["log_std"])),
         )
+        if not categorical:
+            metrics["action_std"] = jnp.mean(jnp.exp(actor.params["log_std"]))
         obs_stats, gs_stats = state.obs_stats, state.gs_stats
         if cfg.obs_norm:  # after the epochs: the ratio must start at 1 under the rollout's normalisation
             obs_stats = update_stats(obs_stats, traj["obs"])

@@ -41,8 +41,9 @@ eval: $(STAMP)
 	@test -n "$(RUN)" || { echo "usage: make eval RUN=runs/<algo>-<scenario>-<time> [EPISODES=100]" >&2; exit 2; }
 	$(BIN)/python -m tamarl_jax.train.eval $(RUN) --episodes $(EPISODES) $(ARGS)
 
+# Two workers, each test file whole on one (tests/conftest.py): the suite is compile-bound.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q tests
+	$(BIN)/python -m pytest -q -n 2 --dist loadgroup tests
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/topology.py $(ARGS)

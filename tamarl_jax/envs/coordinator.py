@@ -16,7 +16,9 @@ Coordinators return a new :class:`TaskState`; they never unassign and never touc
 - :func:`topology_assign`: the same, restricted by the **angular-order rule** below.
 - :func:`apply_learned_assignment`: a learner's per-arm choice ``choices [N]`` in [-1, T-1] (-1: none);
   choices of busy arms, of non-ready or unreachable tasks are ignored; when several arms choose one
-  task, the first in ``arm_order`` (default: arm index) gets it.
+  task, the first in ``arm_order`` (default: arm index) gets it. :func:`choice_mask` says which
+  choices a learner may make: a free arm with a ready process in reach takes one of them; "none" is
+  left only where nothing is available (unless the learner is allowed to decline, an ablation).
 
 **Angular-order rule.** Arms sit on a ring around the casing axis (ring order = order of their base
 azimuths). Arm i's *angular position* is the azimuth of its assigned target when busy, else of its
@@ -179,6 +181,23 @@ def topology_assign(
 
     ts, _ = lax.fori_loop(0, order.shape[0], body, (ts, position), unroll=True)
     return ts
+
+
+def choice_mask(available: jnp.ndarray, may_decline: bool = False) -> jnp.ndarray:
+    """[..., T] bool ``available`` (the observation block: task ready, arm free, target in reach) ->
+    [..., 1 + T] bool, the coordinator choices an arm may make: column 0 is "take none" (``choices =
+    -1``), column 1 + t task t.
+
+    "None" is allowed only where no task is available, unless ``may_decline``. Why: with declining
+    always allowed, a learned coordinator can settle on never taking a task (one of three TA-MAPPO
+    seeds did on ``simple``, 6.55M steps, benchmarks/RESULTS.md), and a deterministic policy's argmax
+    over near-uniform initial logits declines from the start. The built-in coordinators never decline.
+    """
+    available = jnp.asarray(available, bool)
+    none = jnp.ones(available.shape[:-1] + (1,), bool)
+    if not may_decline:
+        none = ~jnp.any(available, axis=-1, keepdims=True)
+    return jnp.concatenate([none, available], axis=-1)
 
 
 def apply_learned_assignment(

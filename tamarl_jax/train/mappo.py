@@ -26,9 +26,9 @@ TA-MAPPO adds, each behind its own switch (the study ablates them one at a time)
    preset (:mod:`.config`); baselines run ``monitor``.
 4. ``hierarchy``: a coordinator head (categorical over "take nothing" and the T tasks, masked to the
    processes that are ready, unassigned and within the arm's reach: the observation's ``available``
-   block) trained with the same PPO objective, its log-probability added to the arm's; the
-   environment then runs its ``learned`` coordinator. Switched off, the environment's fixed
-   ``greedy`` assignment is used.
+   block; "take nothing" only where none is, unless ``coord_may_decline``) trained with the same PPO
+   objective, its log-probability added to the arm's; the environment then runs its ``learned``
+   coordinator. Switched off, the environment's fixed ``greedy`` assignment is used.
 
 The per-step cost of arm i (all terms >= 0, from the environment's own reward terms so that they
 agree with what the reward penalises):
@@ -51,6 +51,7 @@ import numpy as np
 import optax
 from flax import struct
 
+from tamarl_jax.envs import coordinator as co
 from tamarl_jax.envs.env import Action, MultiArmEnv
 from tamarl_jax.envs.observations import GLOBAL_BLOCKS, OBS_BLOCKS
 from tamarl_jax.train import buffer as buf
@@ -107,6 +108,9 @@ class MAPPOConfig:
     # --- TA component 4: hierarchical control
     hierarchy: bool = False
     coord_entropy_coef: float = 0.01
+    # May a free arm with a task in reach decline it? Off: it must take one (envs.coordinator.choice_mask
+    # says why: a coordinator free to decline can learn to never take a task).
+    coord_may_decline: bool = False
 
     def __post_init__(self):
         if self.reward not in ("agent", "team"):
@@ -214,8 +218,7 @@ def make_mappo(cfg: MAPPOConfig, env: MultiArmEnv, num_envs: int, data_shards: i
         return obs, gs
 
     def allowed_choices(raw_obs):
-        avail = raw_obs[..., avail_slice] > 0.5
-        return jnp.concatenate([jnp.ones(avail.shape[:-1] + (1,), bool), avail], axis=-1)
+        return co.choice_mask(raw_obs[..., avail_slice] > 0.5, cfg.coord_may_decline)
 
     def dist(actor_params, obs_n, raw_obs):
         """(Gaussian mean [.., N, C] or masked action logits, log-std [N, C] or None, coordinator logits)."""

@@ -187,3 +187,17 @@ def test_advance_holds_completes_frees_and_readies_the_next_process(abc):
     assert bool(adv.process_completed[2]) and not adv.task_completed[2]
     assert int(ts.process[1]) == 1 and int(ts.arm_task[2]) == -1 and bool(co.ready_processes(ts, tasks)[1])
     assert int(co.remaining_steps(ts, tasks, 1)[1]) == 1 and int(co.remaining_work(ts, tasks, 1)[1]) == 1
+
+
+def test_choice_mask_lets_an_arm_decline_only_where_nothing_is_available():
+    available = jnp.asarray([[True, False, True], [False, False, False]])
+    forced = np.asarray(co.choice_mask(available))
+    assert forced.tolist() == [[False, True, False, True], [True, False, False, False]]
+    free = np.asarray(co.choice_mask(available, may_decline=True))
+    assert free.tolist() == [[True, True, False, True], [True, False, False, False]]
+    # Every row keeps at least one choice, so a masked categorical is always well defined.
+    batch = jax.random.bernoulli(jax.random.key(0), 0.3, (64, 5, 8))
+    assert np.asarray(co.choice_mask(batch)).any(-1).all()
+    # Exactly one of "none" and "some task" per row when declining is not allowed.
+    m = np.asarray(co.choice_mask(batch))
+    assert (m[..., 0] != m[..., 1:].any(-1)).all()

@@ -121,6 +121,33 @@ def test_evaluation_of_a_saved_run(full_run):
         evaluate_run(run / "checkpoints")
 
 
+def test_an_untrained_deterministic_coordinator_takes_an_available_task():
+    """The learned coordinator may decline ("take none") only where no task is available, unless
+    coord_may_decline; with declining allowed, the argmax of near-uniform initial logits declines."""
+    import dataclasses
+
+    from tamarl_jax.envs.coordinator import choice_mask
+
+    env = make_env("simple", coordinator="learned", safety="off", max_steps=24)
+    cfg = dataclasses.replace(TINY.learner, topology=False, dual_pool=False)
+    es = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(0), 8))
+    available = np.asarray(es.obs[..., env.obs_layout.slices()["available"]] > 0.5)
+    assert available.any(-1).any(), "the test needs arms with a task in reach at reset"
+    for may_decline in (False, True):
+        learner = make_mappo(dataclasses.replace(cfg, coord_may_decline=may_decline), env, num_envs=8)
+        state = learner.init(jax.random.key(1))
+        policy = jax.jit(learner.policy, static_argnames="deterministic")
+        action = policy(state, es, jax.random.key(2), deterministic=True)
+        assign = np.asarray(action.assign)
+        allowed = np.asarray(choice_mask(available, may_decline))
+        assert allowed[np.arange(8)[:, None], np.arange(env.num_agents)[None], assign + 1].all()
+        if not may_decline:
+            assert ((assign >= 0) == available.any(-1)).all()
+        else:
+            # Declining is one of the choices, and at initialisation the argmax takes it somewhere.
+            assert (assign[available.any(-1)] == -1).any()
+
+
 def test_the_critics_fit_a_fixed_batch_and_the_value_loss_falls():
     """Repeated updates on one synthetic trajectory whose returns depend on the global state."""
     env = make_env("simple", safety="active", coordinator="learned", max_steps=24)

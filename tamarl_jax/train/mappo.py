@@ -57,7 +57,15 @@ from tamarl_jax.envs.observations import GLOBAL_BLOCKS, OBS_BLOCKS
 from tamarl_jax.train import buffer as buf
 from tamarl_jax.train.learner import Learner
 from tamarl_jax.train.networks import MLP, select_by_type
-from tamarl_jax.train.normalize import RunningStats, denormalize, init_stats, normalize, update_stats
+from tamarl_jax.train.normalize import (
+    RunningStats,
+    denormalize,
+    init_stats,
+    normalize,
+    preserve_outputs,
+    renormalize,
+    update_stats,
+)
 from tamarl_jax.train.returns import gae
 
 TOPOLOGY_OBS = ("linking", "writhe", "clearance", "self_clearance")
@@ -87,6 +95,9 @@ class MAPPOConfig:
     layer_norm: bool = False
     log_std_init: float = -0.5
     value_norm: bool = True
+    # PopArt's output preservation with value_norm (normalize.preserve_outputs says why): off, a move
+    # of the statistics moves every de-normalised prediction, which bootstrapped targets amplify.
+    preserve_outputs: bool = True
     obs_norm: bool = True
     reward: str = "agent"  # "agent": each arm's own reward; "team": the team reward for every arm
     # "gaussian": diagonal Gaussian over continuous commands (our arms); "categorical": one discrete
@@ -355,14 +366,27 @@ def make_mappo(cfg: MAPPOConfig, env: MultiArmEnv, num_envs: int, data_shards: i
         value_stats = update_stats(state.value_stats, ret) if cfg.value_norm else state.value_stats
         cost_stats = update_stats(state.cost_stats, cost_ret) if cfg.value_norm else state.cost_stats
         nz = (lambda s, x: normalize(s, x)) if cfg.value_norm else (lambda s, x: x)
+        critic0, value_raw, cost_raw = state.critic, traj["value_raw"], traj["cost_raw"]
+        if cfg.value_norm and cfg.preserve_outputs:
+            out = f"Dense_{len(cfg.critic_hidden)}"  # the MLP's output layer
+            keep = lambda p, old, new: {
+                "params": {**p["params"], out: preserve_outputs(p["params"][out], old, new)}
+            }
+            params = dict(critic0.params, value=keep(critic0.params["value"], state.value_stats, value_stats))
+            if cfg.topology:
+                params["cost"] = keep(critic0.params["cost"], state.cost_stats, cost_stats)
+            critic0 = Optimised(params, critic0.opt_state)
+            # The recorded predictions, for value clipping, in the new statistics' units.
+            value_raw = renormalize(state.value_stats, value_stats, value_raw)
+            cost_raw = renormalize(state.cost_stats, cost_stats, cost_raw)
         data = dict(
             obs=traj["obs"],
             gs=traj["gs"],
             raw=traj["raw"],
             choice=traj["choice"],
             logp=traj["logp"],
-            value_raw=traj["value_raw"],
-            cost_raw=traj["cost_raw"],
+            value_raw=value_raw,
+            cost_raw=cost_raw,
             adv=pol_adv,
             target=nz(value_stats, ret),
             cost_target=nz(cost_stats, cost_ret),
@@ -464,7 +488,7 @@ def make_mappo(cfg: MAPPOConfig, env: MultiArmEnv, num_envs: int, data_shards: i
             return (actor, critic), stats
 
         (actor, critic), stats = jax.lax.scan(
-            epoch, (state.actor, state.critic), jax.random.split(key, cfg.epochs)
+            epoch, (state.actor, critic0), jax.random.split(key, cfg.epochs)
         )
         metrics = {k: jnp.mean(v) for k, v in stats.items()}
         metrics.update(

@@ -14,7 +14,14 @@ from tamarl_jax.train import buffer as buf
 from tamarl_jax.train import config as tc
 from tamarl_jax.train.cli import parse
 from tamarl_jax.train.mappo import MAPPOConfig, mappo_config
-from tamarl_jax.train.normalize import denormalize, init_stats, normalize, update_stats
+from tamarl_jax.train.normalize import (
+    denormalize,
+    init_stats,
+    normalize,
+    preserve_outputs,
+    renormalize,
+    update_stats,
+)
 from tamarl_jax.train.returns import gae
 
 
@@ -64,6 +71,32 @@ def test_running_stats_equal_the_batch_statistics_of_everything_seen():
     np.testing.assert_allclose(s.var, allx.var(0), rtol=1e-3)
     x = jnp.asarray(allx[:3], jnp.float32)
     np.testing.assert_allclose(denormalize(s, normalize(s, x)), x, rtol=1e-5, atol=1e-5)
+
+
+def test_popart_keeps_the_critics_real_valued_predictions_when_the_statistics_move():
+    """preserve_outputs against a float64 reference: the rescaled output layer, de-normalised with the
+    new statistics, predicts what the old layer did with the old ones; renormalize likewise."""
+    from tamarl_jax.train.networks import MLP
+
+    net = MLP((8, 8), 1)
+    x = jax.random.normal(jax.random.key(0), (32, 5))
+    params = net.init(jax.random.key(1), x)
+    old = update_stats(
+        init_stats(), jnp.asarray(np.random.default_rng(0).normal(-40.0, 6.0, 500), jnp.float32)
+    )
+    new = update_stats(old, jnp.asarray(np.random.default_rng(1).normal(15.0, 30.0, 500), jnp.float32))
+    assert abs(float(new.mean - old.mean)) > 10 and float(new.var / old.var) > 4  # a real move
+    kept = {
+        "params": {**params["params"], "Dense_2": preserve_outputs(params["params"]["Dense_2"], old, new)}
+    }
+    before = np.asarray(net.apply(params, x), np.float64) * np.sqrt(float(old.var) + 1e-8) + float(old.mean)
+    after = np.asarray(net.apply(kept, x), np.float64) * np.sqrt(float(new.var) + 1e-8) + float(new.mean)
+    np.testing.assert_allclose(after, before, rtol=1e-5, atol=1e-4)
+    # The hidden layers are untouched; only the output layer changes.
+    for k in ("Dense_0", "Dense_1"):
+        assert kept["params"][k] is params["params"][k]
+    v = jnp.asarray([-50.0, -40.0, 0.3])
+    np.testing.assert_allclose(denormalize(new, renormalize(old, new, v)), denormalize(old, v), rtol=1e-5)
 
 
 def test_buffer_writes_selected_rows_in_order_and_wraps_around():

@@ -76,8 +76,10 @@ PEER_SCRIPT = Path("baselines/MAPPO/mappo_rnn_mpe.py")
 # CLIP_EPS 0.2, MAX_GRAD_NORM 0.5, GAMMA 0.99, GAE_LAMBDA 0.95; its layers are 128 wide with relu);
 # the switches the baseline lacks are off (value and observation normalisation). Measured on the
 # CPU at 410k steps: with value normalisation on, a constant 2e-3 diverged (the mean return target
-# ran from -46 to +4000 though every MPE reward is <= 0, and the return fell to -150); 1e-3 with it
-# was steady but slower (-60 against the baseline's -52); this config gave -52 to -54.
+# ran from -46 to +4000 though every MPE reward is <= 0, and the return fell to -150) until the
+# critic's outputs were preserved across moves of the statistics (PopArt, c28fe4a); with that,
+# `--ours value_norm=True` gave -51.99 +- 0.48 (3 seeds) and this config -52.95 +- 0.66. The
+# recorded check keeps this config (value normalisation off), the one the peer table was made with.
 OURS = dict(
     action_dist="categorical",
     actor_lr=2e-3,

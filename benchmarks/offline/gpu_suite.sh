@@ -1,0 +1,52 @@
+#!/bin/bash
+# The GPU measurements of benchmarks/RESULTS.md in one batched command, each stage under its own time
+# limit, writing what it measured to $OUT (default ./gpu_out) as soon as it is done:
+#
+#     STAGES="info env envstep parts trainbench runs" bash benchmarks/offline/gpu_suite.sh
+#
+# Needs the site tarball of pack_site.sh at $SITE_TAR (default .whl/site.tar.xz) unless the packages
+# are installed. Stage settings are environment variables (defaults in the case arms below), e.g.
+# T_ENV=150 ENV_S=complex ENV_STEPS=20 for a short `complex` physics stage, UPD=100 for the runs.
+set -u
+export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
+OUT=${OUT:-$PWD/gpu_out}; mkdir -p "$OUT"
+LOG=$OUT/log.txt
+T0=$(date +%s)
+el() { echo $(( $(date +%s) - T0 )); }
+SITE_TAR=${SITE_TAR:-.whl/site.tar.xz}
+if [ -f "$SITE_TAR" ]; then
+  mkdir -p /tmp/site && tar xJf "$SITE_TAR" -C /tmp/site || { echo "untar failed" | tee "$LOG"; exit 3; }
+  export PYTHONPATH=/tmp/site:$PWD
+fi
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jaxcache}
+stage() {  # stage NAME LIMIT_S CMD...
+  local name=$1 limit=$2; shift 2
+  echo "=== $name (limit ${limit}s) start at $(el)s: $*" | tee -a "$LOG"
+  timeout -k 5 "$limit" "$@" > >(grep -v "Failed to import" | tee -a "$LOG") 2>&1
+  echo "=== $name rc=$? end at $(el)s" | tee -a "$LOG"
+}
+B=benchmarks
+for s in ${STAGES:-info env envstep parts trainbench}; do case $s in
+info) stage info 60 bash -c 'nvidia-smi -L; nproc; python3 -c "import sys, jax, mujoco, flax; print(sys.version); print(jax.__version__, mujoco.__version__, flax.__version__, jax.devices())"' ;;
+env) stage env "${T_ENV:-200}" python3 $B/env.py --scenarios ${ENV_S:-simple complex} --batches ${ENV_B:-16384} \
+       --contacts on --compile-workers 4 --c-threads "$(nproc)" --steps "${ENV_STEPS:-100}" \
+       --repeats "${ENV_REP:-5}" --json "$OUT/env.json" ;;
+envstep) stage envstep "${T_STEP:-260}" python3 $B/env_step.py --scenarios ${STEP_S:-simple complex} \
+       --batches ${STEP_B:-16384} --variants ${STEP_V:-physics full topology} --json "$OUT/env_step.json" ;;
+parts) stage parts "${T_PARTS:-240}" bash -c "cd $B && python3 env_step_parts.py --scenario ${PARTS_S:-complex} \
+       --batch ${PARTS_B:-16384} --steps 10 --warm 10 --repeats 2 --json $OUT/parts.json" ;;
+trainbench) stage trainbench "${T_TB:-200}" python3 $B/train.py --algos ${TB_A:-ta_mappo mappo} --scenarios simple \
+       --batches ${TB_B:-1024} --rollout 64 --updates 2 --repeats 2 --json "$OUT/train.json" ;;
+runs) for a in ${ALGOS:-ta_mappo mappo}; do
+        stage "run_$a" "${T_RUN:-270}" python3 -m tamarl_jax.train --algo "$a" --scenario "${SCEN:-simple}" \
+          --seeds 3 --updates "${UPD:-60}" --updates-per-chunk "${UPC:-10}" --eval-episodes 64 \
+          --run-root /tmp/runs --no-progress ${RUN_ARGS:-}
+        d=$(ls -d /tmp/runs/"$a"-* 2>/dev/null | tail -1)
+        if [ -n "$d" ]; then
+          cp "$d/metrics.jsonl" "$OUT/${a}_metrics.jsonl" 2>/dev/null
+          cp "$d/summary.json" "$OUT/${a}_summary.json" 2>/dev/null
+        fi
+      done ;;
+*) echo "unknown stage $s" | tee -a "$LOG" ;;
+esac; done
+echo "done at $(el)s" | tee -a "$LOG"

@@ -52,7 +52,7 @@ class TrainConfig:
     # Minibatch groups of the environment batch (None: the data-parallel device count). Minibatches
     # are drawn within each group, so a run with the same groups gives the same numbers on 1 or n devices.
     data_shards: int | None = None
-    run_root: str = "runs"
+    run_root: str = "runs"  # folder that holds the run folders <algo>-<scenario>-<time>/
     video: bool = False  # render one evaluation episode of seed 0 into the run folder
     progress: bool = True
 

@@ -2,6 +2,7 @@
 
     python -m tamarl_jax.train --algo ta_mappo --scenario simple --seeds 3
     python -m tamarl_jax.train --algo mappo --updates 50 --learner.actor-lr 3e-4 --env max_steps=200
+    python -m tamarl_jax.train --algo ta_masac --learner.gradient-steps 128 --learner.no-clipped-double-q
     python -m tamarl_jax.train --resume runs/ta_mappo-simple-20261212-120000
 
 ``--algo`` and ``--scenario`` pick the preset (:func:`config.preset`, sized for the device); every other
@@ -38,7 +39,15 @@ def parse(argv: list[str]) -> tuple[tc.TrainConfig | None, str | None]:
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
     rest = _env_pairs(rest)
-    cfg = tyro.cli(tc.TrainConfig, default=default, args=rest, prog="python -m tamarl_jax.train")
+    # AvoidSubcommands: ``learner`` is a union of config types (one per algorithm family); with the
+    # preset's value as the default, tyro parses ``--learner.<field>`` of that type, no subcommand.
+    cfg = tyro.cli(
+        tc.TrainConfig,
+        default=default,
+        args=rest,
+        prog="python -m tamarl_jax.train",
+        config=(tyro.conf.AvoidSubcommands,),
+    )
     try:
         return tc.validate(cfg), None
     except ValueError as e:

@@ -5,6 +5,11 @@ pairs with it: the safety layer ``active`` for topology-aware variants, ``monito
 the ``learned`` coordinator where hierarchical control is on, the fixed ``greedy`` one elsewhere).
 The device selects the size: a small configuration that finishes on a laptop CPU in minutes, and a
 GPU-sized one. Every field can then be overridden from the command line (:mod:`.cli`).
+
+The learner's config type follows the algorithm's family (:data:`LEARNER_CONFIGS`): MAPPO and
+TA-MAPPO take a :class:`MAPPOConfig`, MASAC and TA-MASAC a :class:`MASACConfig`, MADDPG and TA-MADDPG
+a :class:`MADDPGConfig`; ``TrainConfig.learner`` holds one of them, and :func:`from_dict` restores
+the right one from a saved ``config.json``.
 """
 
 from __future__ import annotations
@@ -15,16 +20,24 @@ from dataclasses import dataclass, field
 import jax
 
 from tamarl_jax.envs.scene_config import SCENARIO_NAMES
+from tamarl_jax.train.maddpg import MADDPGConfig
 from tamarl_jax.train.mappo import MAPPOConfig
+from tamarl_jax.train.masac import MASACConfig
+from tamarl_jax.train.offpolicy import OffPolicyConfig
 
-# Algorithms of the study that this codebase trains, and those that are not built yet.
-ALGORITHMS = ("mappo", "ta_mappo")
+# Algorithms of the study that this codebase trains (with their learner config type), and those that
+# are not built yet.
+LEARNER_CONFIGS = {
+    "mappo": MAPPOConfig,
+    "ta_mappo": MAPPOConfig,
+    "masac": MASACConfig,
+    "ta_masac": MASACConfig,
+    "maddpg": MADDPGConfig,
+    "ta_maddpg": MADDPGConfig,
+}
+ALGORITHMS = tuple(LEARNER_CONFIGS)
 PLANNED = {
     "happo": "not built yet",
-    "masac": "issue #5",
-    "maddpg": "issue #5",
-    "ta_masac": "issue #5",
-    "ta_maddpg": "issue #5",
     "facmac": "not built yet",
     "maac": "not built yet",
     "qddpg": "not built yet",
@@ -47,7 +60,9 @@ class TrainConfig:
     checkpoint_every: int = 1  # chunks between checkpoints (the last chunk is always saved)
     safety: str = "monitor"  # the environment's safety mode (presets: active for TA variants)
     env: dict[str, str] = field(default_factory=dict)  # EnvConfig overrides, e.g. {"max_steps": "200"}
-    learner: MAPPOConfig = field(default_factory=MAPPOConfig)
+    learner: MAPPOConfig | MASACConfig | MADDPGConfig = field(
+        default_factory=MAPPOConfig
+    )  # see LEARNER_CONFIGS
     seed_devices: int | None = None  # devices the seeds are split over (None: as many as divide both)
     # Minibatch groups of the environment batch (None: the data-parallel device count). Minibatches
     # are drawn within each group, so a run with the same groups gives the same numbers on 1 or n devices.
@@ -81,6 +96,11 @@ def check_algo(algo: str) -> None:
     )
 
 
+def learner_config_type(algo: str) -> type:
+    check_algo(algo)
+    return LEARNER_CONFIGS[algo]
+
+
 def check_scenario(scenario: str) -> None:
     if scenario not in SCENARIO_NAMES:
         raise ValueError(f"unknown scenario {scenario!r}; valid names: {list(SCENARIO_NAMES)}")
@@ -96,12 +116,29 @@ def preset(algo: str, scenario: str = "simple", gpu: bool | None = None) -> Trai
     check_scenario(scenario)
     gpu = on_gpu() if gpu is None else gpu
     ta = algo.startswith("ta_")
-    learner = MAPPOConfig(topology=ta, dual_pool=ta, hierarchy=ta)
-    size = (
-        dict(num_envs=1024, rollout_steps=64, updates=200, updates_per_chunk=10, eval_episodes=256)
-        if gpu
-        else {}
-    )
+    switches = dict(topology=ta, dual_pool=ta, hierarchy=ta)
+    cls = LEARNER_CONFIGS[algo]
+    if cls is MAPPOConfig:
+        learner = MAPPOConfig(**switches)
+        size = (
+            dict(num_envs=1024, rollout_steps=64, updates=200, updates_per_chunk=10, eval_episodes=256)
+            if gpu
+            else {}
+        )
+    else:
+        # Off-policy: every update writes num_envs x rollout_steps transitions and takes
+        # gradient_steps SGD steps. CPU: 512 transitions and 64 steps of batch 256 per update, small
+        # networks (a smoke-sized run like MAPPO's). GPU: 8192 transitions and 128 steps of batch 1024
+        # per update (not yet tuned on a GPU).
+        if gpu:
+            size = dict(num_envs=512, rollout_steps=16, updates=300, updates_per_chunk=10, eval_episodes=256)
+            sizes = dict(network="M", batch_size=1024, gradient_steps=128, buffer_capacity=262_144,
+                         critical_capacity=65_536, learning_starts=16_384)  # fmt: skip
+        else:
+            size = {}
+            sizes = dict(network="S", batch_size=256, gradient_steps=64, buffer_capacity=16_384,
+                         critical_capacity=4096, learning_starts=1024)  # fmt: skip
+        learner = cls(**switches, **sizes)
     return TrainConfig(
         algo=algo, scenario=scenario, safety="active" if ta else "monitor", learner=learner, **size
     )
@@ -126,6 +163,24 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         raise ValueError(f"safety must be one of {SAFETY_MODES}, got {cfg.safety!r}")
     if "coordinator" in cfg.env or "safety" in cfg.env:
         raise ValueError("set the coordinator through learner.hierarchy and the safety mode through --safety")
+    want = LEARNER_CONFIGS[cfg.algo]
+    if type(cfg.learner) is not want:
+        raise ValueError(
+            f"algorithm {cfg.algo!r} takes a {want.__name__} learner config, got {type(cfg.learner).__name__}"
+        )
+    if isinstance(cfg.learner, OffPolicyConfig):
+        lc = cfg.learner
+        if lc.buffer_capacity < cfg.env_steps_per_update:
+            raise ValueError(
+                f"learner.buffer_capacity={lc.buffer_capacity} is smaller than one update's transitions "
+                f"(num_envs x rollout_steps = {cfg.env_steps_per_update})"
+            )
+        room = lc.buffer_capacity + (lc.critical_capacity if lc.dual_pool else 0)
+        if lc.learning_starts > room:
+            raise ValueError(
+                f"learner.learning_starts={lc.learning_starts} exceeds what the replay can hold ({room}): "
+                "learning would never start"
+            )
     return cfg
 
 
@@ -150,6 +205,7 @@ def to_dict(cfg: TrainConfig) -> dict:
 
 
 def from_dict(d: dict) -> TrainConfig:
-    """Inverse of :func:`to_dict` (JSON turns tuples into lists: they are turned back)."""
+    """Inverse of :func:`to_dict` (JSON turns tuples into lists: they are turned back); the learner
+    config's type follows the algorithm."""
     learner = {k: tuple(v) if isinstance(v, list) else v for k, v in d["learner"].items()}
-    return TrainConfig(**{**d, "learner": MAPPOConfig(**learner)})
+    return TrainConfig(**{**d, "learner": learner_config_type(d["algo"])(**learner)})

@@ -25,7 +25,9 @@ from tamarl_jax.train import config as tc
 from tamarl_jax.train.checkpoint import Checkpointer
 from tamarl_jax.train.evaluate import episode_table_sums, make_evaluate
 from tamarl_jax.train.loop import EPISODE_KEYS, make_mesh, make_train, study_metrics
-from tamarl_jax.train.mappo import make_mappo
+from tamarl_jax.train.maddpg import MADDPGConfig, make_maddpg
+from tamarl_jax.train.mappo import MAPPOConfig, make_mappo
+from tamarl_jax.train.masac import MASACConfig, make_masac
 from tamarl_jax.train.plots import plot_learning_curves
 from tamarl_jax.train.run_dir import MetricsLog, make_run_dir, write_json_atomic
 
@@ -50,8 +52,22 @@ def build(cfg: tc.TrainConfig, devices=None):
     data_shards = cfg.data_shards or mesh.shape["data"]
     if data_shards % mesh.shape["data"]:
         raise ValueError(f"data_shards={data_shards} must be a multiple of {mesh.shape['data']} data devices")
-    learner = make_mappo(cfg.learner, env, cfg.num_envs, data_shards)
+    learner = make_learner(cfg, env, data_shards)
     return env, learner, make_train(env, learner, cfg.num_envs, cfg.rollout_steps), mesh
+
+
+def make_learner(cfg: tc.TrainConfig, env, data_shards: int = 1):
+    """The learner of a validated config's algorithm family. MAPPO draws its minibatches within each
+    of ``data_shards`` groups of the environment batch; the off-policy learners sample their replay
+    memory (replicated per seed) and need no such grouping."""
+    lc = cfg.learner
+    if isinstance(lc, MAPPOConfig):
+        return make_mappo(lc, env, cfg.num_envs, data_shards)
+    if isinstance(lc, MASACConfig):
+        return make_masac(lc, env)
+    if isinstance(lc, MADDPGConfig):
+        return make_maddpg(lc, env)
+    raise TypeError(f"no learner for a {type(lc).__name__}")
 
 
 def seed_keys(cfg: tc.TrainConfig) -> jax.Array:

@@ -127,10 +127,10 @@ def test_buffer_samples_only_written_slots_and_flags_an_empty_buffer():
 
 
 def test_bad_configurations_fail_at_once_naming_the_valid_choices():
-    with pytest.raises(ValueError, match="available: \\['mappo', 'ta_mappo'\\]"):
+    with pytest.raises(ValueError, match="available: \\['mappo', 'ta_mappo', 'masac', 'ta_masac', 'maddpg'"):
         tc.preset("mapo")
-    with pytest.raises(ValueError, match="not available yet.*issue #5"):
-        tc.preset("masac")
+    with pytest.raises(ValueError, match="'happo' is not available yet \\(not built yet\\)"):
+        tc.preset("happo")
     with pytest.raises(ValueError, match="valid names: \\['simple', 'medium', 'complex'\\]"):
         tc.preset("mappo", "huge")
     with pytest.raises(ValueError, match="num_envs must be >= 1"):

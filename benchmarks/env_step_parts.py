@@ -39,6 +39,7 @@ import tamarl_jax  # noqa: F401  (sets the XLA CPU flag; must come before jax)
 # isort: on
 import jax
 import jax.numpy as jnp
+from _cli import parse_overrides
 from env_step import FULL_HOOKS, physics_program
 from jax import lax
 from mujoco import mjx
@@ -71,7 +72,7 @@ def part_program(env, part: str, batch: int, steps: int):
             tk = env.task_arrays
             prio = jnp.where(busy, tk.priority[jnp.maximum(ts.arm_task, 0)] + 1, 0)
             return safety_filter(cfg.safety, env.mjx_model, idx, s.data, cmd, prev, prio, st.link_radius,
-                                 s.info["word"], s.info["topology"])  # fmt: skip
+                                 s.info["word"], s.info["topology"], cfg.topology_impl)  # fmt: skip
         if part == "kinematics":
             return mjx.kinematics(env.mjx_model, s.data.replace(qpos=s.data.qpos + eps)).site_xpos
         if part == "topology":
@@ -134,15 +135,17 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--warm", type=int, default=20, help="random steps before the states are used")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--parts", nargs="+", default=list(PARTS), choices=PARTS)
+    ap.add_argument("--env", nargs="*", default=[], metavar="KEY=VALUE", help="EnvConfig overrides")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
 
-    env = make_env(args.scenario, safety="active", **FULL_HOOKS)
+    env = make_env(args.scenario, safety="active", **{**FULL_HOOKS, **parse_overrides(args.env)})
     b = args.batch
     s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(0), b))
     device = f"{jax.default_backend()}:{jax.devices()[0].device_kind}"
     print(f"# {device}, jax {jax.__version__}; {args.scenario}, batch {b}, {args.steps} control steps per "
-          f"call, best of {args.repeats}; states after {args.warm} random steps", flush=True)  # fmt: skip
+          f"call, best of {args.repeats}; states after {args.warm} random steps; topology_impl "
+          f"{env.cfg.topology_impl}; overrides {args.env}", flush=True)  # fmt: skip
     print(f"{'part':>11} {'compile s':>9} {'ms/step':>9} {'share':>6}", flush=True)
 
     def compile_part(part, carry):

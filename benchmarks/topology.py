@@ -58,6 +58,45 @@ def kernel_pass(c):
     return f.linking, f.writhe, f.clearance
 
 
+# Named variants of the Pallas kernel for --kernel-variants (keyword arguments of
+# topology_features_kernel): its arithmetic (fast), its loop unrolling and its launch shape.
+KERNEL_VARIANTS = {
+    "k_v3": {},
+    "k_fast": dict(fast=True),
+    "k_inner": dict(unroll="inner"),
+    "k_fast_inner": dict(fast=True, unroll="inner"),
+    "k_fast_w2": dict(fast=True, num_warps=2),
+    "k_fast_b64": dict(fast=True, block=64),
+    "k_fast_inner_w8": dict(fast=True, unroll="inner", num_warps=8),
+    "k_preload": dict(unroll="preload"),
+    "k_fast_preload": dict(fast=True, unroll="preload"),
+    "k_fast_preload_w8_b256": dict(fast=True, unroll="preload", num_warps=8, block=256),
+    "k_fast_preload_link_only": dict(fast=True, unroll="preload", only="linking"),
+    "k_fast_preload_clear_only": dict(fast=True, unroll="preload", only="clearance"),
+    "k_fast_link_only": dict(fast=True, only="linking"),  # breakdown: not the full result
+    "k_fast_clear_only": dict(fast=True, only="clearance"),
+    "k_fast_w8_b256": dict(fast=True, num_warps=8, block=256),
+    "k_fast_w1_b32": dict(fast=True, num_warps=1, block=32),
+}
+
+
+def kernel_variant(options: dict):
+    from tamarl_jax.topology.kernel import topology_features_kernel
+
+    def run(c):
+        f = topology_features_kernel(c, **options)
+        return f.linking, f.writhe, f.clearance
+
+    return run
+
+
+def max_abs_diff(fn, ref_fn, x) -> float:
+    """Largest |difference| from the reference pass over every output (finite entries)."""
+    out, ref = jax.jit(fn)(x), jax.jit(ref_fn)(x)
+    diffs = [jnp.max(jnp.where(jnp.isfinite(r), jnp.abs(o - r), 0.0)) for o, r in zip(out, ref, strict=True)]
+    return float(max(diffs))
+
+
 def time_fn(fn, x, reps: int) -> tuple[float, float]:
     """(compile seconds, median run seconds) of a jitted fn, timed with block_until_ready."""
     t0 = time.perf_counter()
@@ -85,6 +124,10 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--reps", type=int, default=None, help="timed repetitions (default: 20 GPU, 3 CPU)")
     p.add_argument("--naive", action="store_true", help="also time the naive all-pairs pass")
     p.add_argument("--kernel", action="store_true", help="also time the Pallas kernel (GPU only)")
+    p.add_argument(
+        "--kernel-variants", nargs="*", default=[], choices=sorted(KERNEL_VARIANTS),
+        help="also time these kernel variants (GPU only), with their max |difference| from the XLA pass",
+    )  # fmt: skip
     p.add_argument("--x64", action="store_true", help="float64 instead of float32")
     p.add_argument("--json", type=str, default=None, help="write the rows to this JSON file")
     args = p.parse_args(argv)
@@ -97,8 +140,8 @@ def main(argv=None) -> list[dict]:
     device = f"{dev.platform}:{getattr(dev, 'device_kind', '')}".rstrip(":")
     print(f"# device {device} ({jax.device_count()} visible), jax {jax.__version__}, {platform.node()}")
     print(f"# dtype {jnp.dtype(dtype).name}, median of {reps} runs after one warm-up")
-    cols = ("pass", 6), ("N", 3), ("S", 3), ("batch", 6), ("compile s", 9), ("ms/call", 9), ("us/env", 8)
-    print(" ".join(f"{name:>{width}}" for name, width in cols) + f" {'Gpairs/s':>9}")
+    cols = ("pass", 15), ("N", 3), ("S", 3), ("batch", 6), ("compile s", 9), ("ms/call", 9), ("us/env", 8)
+    print(" ".join(f"{name:>{width}}" for name, width in cols) + f" {'Gpairs/s':>9} {'max |diff|':>10}")
     rows = []
     key = jax.random.key(0)
     for n in args.arms:
@@ -108,22 +151,25 @@ def main(argv=None) -> list[dict]:
                 passes = [("xla", fused_pass)]
                 passes += [("kernel", kernel_pass)] if args.kernel else []
                 passes += [("naive", naive_pass)] if args.naive else []
+                passes += [(v, kernel_variant(KERNEL_VARIANTS[v])) for v in args.kernel_variants]
                 for name, fn in passes:
                     try:
                         comp, run = time_fn(fn, x, reps)
                     except Exception as err:  # a pass that cannot run here (e.g. the kernel on CPU)
-                        print(f"{name:>6} {n:>3} {s:>3} {b:>6} failed: {type(err).__name__}: {str(err)[:80]}")
+                        msg = f"{type(err).__name__}: {str(err)[:70]}"
+                        print(f"{name:>15} {n:>3} {s:>3} {b:>6} failed: {msg}")
                         continue
+                    diff = max_abs_diff(fn, fused_pass, x) if name != "xla" else 0.0
                     pairs = segment_pairs(n, s) * b
                     row = dict(
                         pass_=name, arms=n, segments=s, batch=b, compile_s=comp, ms_per_call=run * 1e3,
                         us_per_env=run * 1e6 / b, gpairs_per_s=pairs / run / 1e9, device=device,
-                        dtype=jnp.dtype(dtype).name,
+                        dtype=jnp.dtype(dtype).name, max_abs_diff_vs_xla=diff,
                     )  # fmt: skip
                     rows.append(row)
                     print(
-                        f"{name:>6} {n:>3} {s:>3} {b:>6} {comp:>9.2f} {row['ms_per_call']:>9.3f} "
-                        f"{row['us_per_env']:>8.3f} {row['gpairs_per_s']:>9.3f}",
+                        f"{name:>15} {n:>3} {s:>3} {b:>6} {comp:>9.2f} {row['ms_per_call']:>9.3f} "
+                        f"{row['us_per_env']:>8.3f} {row['gpairs_per_s']:>9.3f} {diff:>10.2e}",
                         flush=True,
                     )
     if args.json:

@@ -453,3 +453,35 @@ def test_unrolled_kernel_equals_the_looped_kernel_in_the_interpreter():
     out = topology_features_kernel(arms, mask, interpret=True, block=8, unroll=True)
     for name in ("linking", "writhe", "clearance"):
         np.testing.assert_allclose(getattr(out, name), getattr(ref, name), atol=1e-6, err_msg=name)
+
+
+def _pallas_grids(jaxpr) -> list[tuple]:
+    """Grids of every pallas_call in a (nested) jaxpr."""
+    grids = []
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "pallas_call":
+            grids.append(tuple(eqn.params["grid_mapping"].grid))
+        for value in eqn.params.values():
+            for sub in value if isinstance(value, (tuple, list)) else (value,):
+                inner = getattr(sub, "jaxpr", sub)
+                if hasattr(inner, "eqns"):
+                    grids += _pallas_grids(inner)
+    return grids
+
+
+def test_vmapped_kernel_folds_the_mapped_axes_into_one_launch():
+    """vmap over seeds and environments (as the env and the safety layer call it) must give the
+    batched pass's numbers from one launch whose grid is still (arm i, arm j, env block): a
+    pallas_call's default vmap rule adds a grid axis per mapped element instead, each program
+    then filling one of its vector lanes."""
+    rng = np.random.default_rng(10)
+    arms = jnp.asarray(np.stack([[[smooth_walk(rng, 6, step=0.4) for _ in range(3)] for _ in range(4)]
+                                 for _ in range(2)]), jnp.float32)  # fmt: skip
+    mask = jnp.ones((3, 5), bool).at[1, 3:].set(False)  # shared by every environment (unbatched)
+    per_env = lambda c: topology_features(c, mask, impl="interpret")
+    out = jax.vmap(jax.vmap(per_env))(arms)
+    ref = features(arms, mask=jnp.broadcast_to(mask, (2, 4, 3, 5)))
+    for name in ("linking", "writhe", "clearance"):
+        np.testing.assert_allclose(getattr(out, name), getattr(ref, name), atol=2e-6, err_msg=name)
+    grids = _pallas_grids(jax.make_jaxpr(jax.vmap(jax.vmap(per_env)))(arms).jaxpr)
+    assert grids and all(g == (3, 3, 1) for g in grids), grids  # 8 environments fit one block

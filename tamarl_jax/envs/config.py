@@ -87,7 +87,9 @@ class EnvConfig:
     init_settle_steps: int = 50  # physics steps (C engine) that settle each cached state
     seed: int = 0  # host-side seed of the reset cache
     refresh_kinematics: bool = False  # mjx.kinematics after the substeps (see env module doc)
-    topology_impl: str = "xla"  # passed to topology_features
+    # passed to topology_features, in the env's pass and the safety layer's prediction alike: "auto" is the
+    # Pallas kernel on a GPU (2x the XLA pass for 10 arms, benchmarks/RESULTS.md) and XLA elsewhere
+    topology_impl: str = "auto"
     debug: bool = False  # report non-finite observations from inside jit (jax.debug.callback)
 
     @property

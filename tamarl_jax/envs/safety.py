@@ -124,11 +124,14 @@ class Prediction:
     tips: jax.Array  # [N, 3]
 
 
-def predict(model: mjx.Model, index: SceneIndex, data: mjx.Data, commands: jax.Array) -> Prediction:
-    """Forward kinematics of the commanded joint targets (no dynamics), then the topology pass."""
+def predict(
+    model: mjx.Model, index: SceneIndex, data: mjx.Data, commands: jax.Array, impl: str = "auto"
+) -> Prediction:
+    """Forward kinematics of the commanded joint targets (no dynamics), then the topology pass
+    (``impl`` as in :func:`topology_features`; the env passes its ``topology_impl``)."""
     qpos = commanded_qpos(commands, index, data.qpos)
     d = mjx.kinematics(model, data.replace(qpos=qpos))  # xpos and site_xpos: all centerlines need
-    feats = topology_features(centerlines(d, index), centerline_mask(index))
+    feats = topology_features(centerlines(d, index), centerline_mask(index), impl=impl)
     return Prediction(features=feats, tips=tip_positions(d, index))
 
 
@@ -233,11 +236,13 @@ def safety_filter(
     link_radius: jax.Array,
     word: BraidWord,
     current: TopologyFeatures,
+    impl: str = "auto",
 ) -> SafetyOutput:
     """Filter one environment's section commands [N, C] (see the module doc for every rule).
 
     ``priority`` [N] (higher goes first), ``link_radius`` [N], ``word`` the current reduced braid word
-    of the arm tips, ``current`` the topology of the current configuration (that of ``data``).
+    of the arm tips, ``current`` the topology of the current configuration (that of ``data``),
+    ``impl`` the topology pass's implementation (:func:`topology_features`).
     """
     if cfg.mode == "off":
         return _passthrough(commands)
@@ -248,7 +253,7 @@ def safety_filter(
     moved = jnp.any(jnp.abs(commands - prev_commands) > cfg.move_tol, axis=-1)
     cur_tips = tip_positions(data, index)
 
-    pred = predict(model, index, data, commands)
+    pred = predict(model, index, data, commands, impl)
     reasons, new_len = _violations(cfg, pred, current, cur_tips, word, moved, below, link_radius)
     suppressed = jnp.any(reasons, axis=-1)
     if cfg.replacement == "hold":
@@ -258,7 +263,7 @@ def safety_filter(
     safe = jnp.where(suppressed[:, None], replacement, commands)
 
     if cfg.repredict:
-        pred2 = predict(model, index, data, safe)
+        pred2 = predict(model, index, data, safe, impl)
         moved2 = moved & ~suppressed
         reasons2, _ = _violations(cfg, pred2, current, cur_tips, word, moved2, below, link_radius)
         # Every still-moving arm that the second prediction blames, whatever its priority.

@@ -6,6 +6,10 @@ through a ``custom_vjp`` so that it stays differentiable. Both give the same num
 rounding (tested through Pallas' CPU interpreter here, and on an H100: max difference 1.2e-7 in
 linking, 3e-8 in writhe, 0 in clearance over 1000 ten-arm scenes).
 
+Under ``vmap`` the kernel call folds the mapped axes into its own batch (:func:`_lane_batched`),
+so a kernel called per environment inside the env's ``vmap`` is still one launch over every
+environment.
+
 ``impl="auto"`` picks the kernel on a GPU backend and XLA elsewhere: on one H100 (jax 0.11.2) the
 kernel took 1.60 ms against XLA's 3.52 ms for 10 arms x 12 segments x 16k environments, 0.52 against
 0.72 ms for 4 arms (benchmarks/RESULTS.md). It was compiled by Triton only with jax 0.11.2, the
@@ -15,6 +19,7 @@ device's version; the project pins 0.10.2, whose Pallas front end the interprete
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 
 from tamarl_jax.topology.gauss import TopologyFeatures, topology_features_xla
 from tamarl_jax.topology.kernel import topology_features_kernel
@@ -22,13 +27,43 @@ from tamarl_jax.topology.kernel import topology_features_kernel
 IMPLS = ("auto", "xla", "kernel", "interpret")
 
 
+def _lane_batched(interpret: bool):
+    """The kernel as a function whose ``vmap`` folds the mapped axis into the kernel's own batch.
+
+    Without this rule, ``vmap`` of a ``pallas_call`` adds a grid axis per mapped element: a kernel
+    called per environment inside the env's ``vmap`` then filled 1 of its 128 vector lanes with
+    work (the `complex` safety filter took 66 ms per step on an H200, against 1.4 ms for the same
+    pass batched). Here every level of ``vmap`` (seeds, environments) becomes leading batch axes of
+    one kernel launch.
+    """
+
+    @jax.custom_batching.custom_vmap
+    def run(centerlines, mask):
+        return topology_features_kernel(centerlines, mask, interpret=interpret)
+
+    @run.def_vmap
+    def _rule(axis_size, in_batched, centerlines, mask):
+        c_b, m_b = in_batched
+        if not c_b:
+            centerlines = jnp.broadcast_to(centerlines, (axis_size,) + centerlines.shape)
+        if not m_b:
+            mask = jnp.broadcast_to(mask, (axis_size,) + mask.shape)
+        out = run(centerlines, mask)  # through `run` again, so that nested vmaps fold as well
+        return out, jax.tree.map(lambda _: True, out)
+
+    return run
+
+
+_KERNEL = {False: _lane_batched(False), True: _lane_batched(True)}
+
+
 @jax.custom_vjp
 def _kernel_with_xla_grad(centerlines, mask):
-    return topology_features_kernel(centerlines, mask)
+    return _KERNEL[False](centerlines, mask)
 
 
 def _fwd(centerlines, mask):
-    return topology_features_kernel(centerlines, mask), (centerlines, mask)
+    return _KERNEL[False](centerlines, mask), (centerlines, mask)
 
 
 def _bwd(res, g):
@@ -55,10 +90,9 @@ def topology_features(centerlines, mask=None, impl: str = "auto") -> TopologyFea
         impl = "kernel" if jax.default_backend() == "gpu" else "xla"
     if impl == "xla":
         return topology_features_xla(centerlines, mask)
-    if impl == "interpret":
-        return topology_features_kernel(centerlines, mask, interpret=True)
     if mask is None:
-        mask = jax.numpy.ones(
-            jax.numpy.shape(centerlines)[:-2] + (jax.numpy.shape(centerlines)[-2] - 1,), bool
-        )
+        mask = jnp.ones(jnp.shape(centerlines)[:-2] + (jnp.shape(centerlines)[-2] - 1,), bool)
+    mask = jnp.broadcast_to(jnp.asarray(mask, bool), jnp.shape(centerlines)[:-2] + jnp.shape(mask)[-1:])
+    if impl == "interpret":
+        return _KERNEL[True](centerlines, mask)
     return _kernel_with_xla_grad(centerlines, mask)

@@ -59,24 +59,15 @@ def kernel_pass(c):
 
 
 # Named variants of the Pallas kernel for --kernel-variants (keyword arguments of
-# topology_features_kernel): its arithmetic (fast), its loop unrolling and its launch shape.
+# topology_features_kernel): its launch shape, and each half of its work alone. (The arithmetic and
+# unrolling variants measured in benchmarks/RESULTS.md were removed after they gained nothing; they
+# are in commit 0fa8742.)
 KERNEL_VARIANTS = {
     "k_v3": {},
-    "k_fast": dict(fast=True),
-    "k_inner": dict(unroll="inner"),
-    "k_fast_inner": dict(fast=True, unroll="inner"),
-    "k_fast_w2": dict(fast=True, num_warps=2),
-    "k_fast_b64": dict(fast=True, block=64),
-    "k_fast_inner_w8": dict(fast=True, unroll="inner", num_warps=8),
-    "k_preload": dict(unroll="preload"),
-    "k_fast_preload": dict(fast=True, unroll="preload"),
-    "k_fast_preload_w8_b256": dict(fast=True, unroll="preload", num_warps=8, block=256),
-    "k_fast_preload_link_only": dict(fast=True, unroll="preload", only="linking"),
-    "k_fast_preload_clear_only": dict(fast=True, unroll="preload", only="clearance"),
-    "k_fast_link_only": dict(fast=True, only="linking"),  # breakdown: not the full result
-    "k_fast_clear_only": dict(fast=True, only="clearance"),
-    "k_fast_w8_b256": dict(fast=True, num_warps=8, block=256),
-    "k_fast_w1_b32": dict(fast=True, num_warps=1, block=32),
+    "k_w2": dict(num_warps=2),
+    "k_w8_b256": dict(num_warps=8, block=256),
+    "k_link_only": dict(only="linking"),  # breakdown: not the full result
+    "k_clear_only": dict(only="clearance"),
 }
 
 

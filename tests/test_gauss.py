@@ -443,7 +443,8 @@ def test_pallas_kernel_matches_xla_pass_through_the_interpreter():
 
 
 def test_unrolled_kernel_equals_the_looped_kernel_in_the_interpreter():
-    """Unrolling the segment grid (a scheduling choice for Triton) must not change a single value."""
+    """Unrolling the segment grid (a scheduling choice for Triton) must not change a single value,
+    nor may computing one half of the work alone (``only``) change that half."""
     from tamarl_jax.topology.kernel import topology_features_kernel
 
     rng = np.random.default_rng(9)
@@ -453,6 +454,11 @@ def test_unrolled_kernel_equals_the_looped_kernel_in_the_interpreter():
     out = topology_features_kernel(arms, mask, interpret=True, block=8, unroll=True)
     for name in ("linking", "writhe", "clearance"):
         np.testing.assert_allclose(getattr(out, name), getattr(ref, name), atol=1e-6, err_msg=name)
+    # The benchmark's breakdown switch: each half alone gives its own outputs unchanged.
+    link = topology_features_kernel(arms, mask, interpret=True, block=8, only="linking")
+    clear = topology_features_kernel(arms, mask, interpret=True, block=8, only="clearance")
+    for name, part in (("linking", link), ("writhe", link), ("clearance", clear)):
+        np.testing.assert_allclose(getattr(part, name), getattr(ref, name), atol=1e-6, err_msg=name)
 
 
 def _pallas_grids(jaxpr) -> list[tuple]:

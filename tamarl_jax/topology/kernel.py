@@ -74,52 +74,6 @@ def _distance_sq_row(p1, d1, a, inv_a, a_ok, p3, p4):
     return _g._dot(gap, gap)
 
 
-def _corner_factor_unit(a, b, c, d, ok):
-    """:func:`_corner_factor` with fewer instructions, normalised to |z| = 1 (``fast`` kernels).
-
-    The two triple products share one cross product (a.(b x c) = b.(c x a), a.(c x d) = -d.(c x a)),
-    and the factor is normalised by the rsqrt of the |z|^2 that the validity test computes anyway:
-    off the running product's dependency chain, which then needs no renormalisation.
-    """
-    ca = _g._cross(c, a)
-    n1, n2 = _g._dot(b, ca), -_g._dot(d, ca)
-    ac = _g._dot(a, c)
-    d1 = 1.0 + _g._dot(a, b) + ac + _g._dot(b, c)
-    d2 = 1.0 + ac + _g._dot(a, d) + _g._dot(c, d)
-    re = d1 * d2 - n1 * n2
-    im = d1 * n2 + d2 * n1
-    mag2 = re * re + im * im
-    eps = jnp.finfo(re.dtype).eps
-    through = (re < 0.0) & (jnp.abs(im) <= 64.0 * eps * jnp.abs(re))
-    valid = ok & ~through & (mag2 > _g._tiny(re.dtype))
-    inv = jax.lax.rsqrt(jnp.where(valid, mag2, 1.0))
-    return jnp.where(valid, re * inv, 1.0), jnp.where(valid, im * inv, 0.0)
-
-
-def _distance_sq_row_fast(p1, d1, a, inv_a, a_ok, p3, p4):
-    """:func:`_distance_sq_row` without divisions: one rsqrt gives both 1/e and 1/denom
-    (1/(e denom) = rsqrt(e denom)^2, both >= 0), instead of two IEEE divisions per segment pair."""
-    tiny = _g._tiny(a.dtype)
-    d2, r = _g._sub(p4, p3), _g._sub(p1, p3)
-    e = _g._dot(d2, d2)
-    e_ok = e > tiny
-    b, c, f = _g._dot(d1, d2), _g._dot(d1, r), _g._dot(d2, r)
-    denom = a * e - b * b
-    par = denom <= 1e-6 * a * e + tiny
-    den = jnp.where(par, 1.0, denom)
-    rq = jax.lax.rsqrt(jnp.where(e_ok, jnp.maximum(e * den, 16.0 * tiny * tiny), 1.0))  # no 1/0
-    rq2 = rq * rq
-    inv_e = jnp.where(e_ok, den * rq2, 0.0)
-    s = jnp.where(par | ~a_ok, 0.0, jnp.clip((b * f - c * e) * (e * rq2), 0.0, 1.0))
-    t = (b * s + f) * inv_e
-    s = jnp.where(
-        t < 0.0, jnp.clip(-c * inv_a, 0.0, 1.0), jnp.where(t > 1.0, jnp.clip((b - c) * inv_a, 0.0, 1.0), s)
-    )
-    t = jnp.clip(t, 0.0, 1.0)
-    gap = tuple(r[i] + s * d1[i] - t * d2[i] for i in range(3))
-    return _g._dot(gap, gap)
-
-
 def _loop(lo: int, hi: int, body, carry, unroll: bool):
     """``fori_loop`` over static bounds, or the same loop unrolled in Python (straight-line code
     that Triton can schedule across iterations)."""
@@ -130,7 +84,7 @@ def _loop(lo: int, hi: int, body, carry, unroll: bool):
     return carry
 
 
-def _walk(a_ref, b_ref, ma_ref, mb_ref, *, n_seg: int, self_pairs: bool, unroll=False, fast=False, only=None):
+def _walk(a_ref, b_ref, ma_ref, mb_ref, *, n_seg: int, self_pairs: bool, unroll: bool = False, only=None):
     """Summed Omega and min squared distance over one arm pair's (or one arm's) segment grid.
 
     a_ref, b_ref: [3 * (S + 1), E] vertex rows (row 3 v + axis); ma_ref, mb_ref: [S, E] masks as
@@ -141,19 +95,9 @@ def _walk(a_ref, b_ref, ma_ref, mb_ref, *, n_seg: int, self_pairs: bool, unroll=
     less than pi, so a crossing of the negative real axis is recognised from the signs of the
     imaginary parts alone, and the row's angle is atan2 of the product plus 2 pi per crossing.
 
-    ``unroll``: False (loops), True (both loops as straight-line code), "inner" (the segment loop
-    of arm j unrolled for arm pairs, loops elsewhere) or "preload" ("inner", with arm j's vertices
-    and masks read once per program instead of once per segment of arm i). ``fast``:
-    :func:`_corner_factor_unit` and :func:`_distance_sq_row_fast` (fewer instructions, no divisions;
-    same values up to rounding).
     ``only``: "linking" or "clearance" computes just that part (the other output stays 0 / inf), for
     the benchmark's breakdown of the kernel's time.
     """
-    factor = _corner_factor_unit if fast else _corner_factor
-    distance_sq = _distance_sq_row_fast if fast else _distance_sq_row
-    inner_unroll = bool(unroll) and not (unroll in ("inner", "preload") and self_pairs)
-    outer_unroll = unroll is True
-    preload = unroll == "preload" and not self_pairs
     dtype = a_ref.dtype
     inf = jnp.asarray(jnp.inf, dtype)
     two_pi = jnp.asarray(2.0 * np.pi, dtype)
@@ -161,13 +105,6 @@ def _walk(a_ref, b_ref, ma_ref, mb_ref, *, n_seg: int, self_pairs: bool, unroll=
 
     def vertex(ref, v):
         return ref[3 * v, :], ref[3 * v + 1, :], ref[3 * v + 2, :]
-
-    if preload:  # arm j's vertices and masks read once per program, kept in registers
-        b_rows = [vertex(b_ref, v) for v in range(n_seg + 1)]
-        b_masks = [mb_ref[l, :] > 0.5 for l in range(n_seg)]
-        b_vertex, b_mask = b_rows.__getitem__, b_masks.__getitem__
-    else:
-        b_vertex, b_mask = (lambda v: vertex(b_ref, v)), (lambda l: mb_ref[l, :] > 0.5)
 
     def k_body(k, acc):
         omega_acc, dist_acc = acc
@@ -178,50 +115,48 @@ def _walk(a_ref, b_ref, ma_ref, mb_ref, *, n_seg: int, self_pairs: bool, unroll=
         inv_a = jnp.where(a_ok, 1.0 / jnp.where(a_ok, a, 1.0), 0.0)
         mk = ma_ref[k, :] > 0.5
         l0 = k + 2 if self_pairs else 0
-        p3 = b_vertex(l0)
+        p3 = vertex(b_ref, l0)
         ua, oka = _unit_fast(_g._sub(p3, p1))
         ud, okd = _unit_fast(_g._sub(p3, p2))
         one, zero = jnp.ones_like(a), jnp.zeros_like(a)
 
         def l_body(l, carry):
             pre, pim, wraps, dist_acc, p3, ua, oka, ud, okd = carry
-            p4 = b_vertex(l + 1)
+            p4 = vertex(b_ref, l + 1)
             ub, okb = _unit_fast(_g._sub(p4, p1))
             uc, okc = _unit_fast(_g._sub(p4, p2))
-            pair_ok = mk & b_mask(l)
+            pair_ok = mk & (mb_ref[l, :] > 0.5)
             if only == "clearance":
                 zre, zim = one, zero
             else:
-                zre, zim = factor(ua, ub, uc, ud, pair_ok & oka & okb & okc & okd)
+                zre, zim = _corner_factor(ua, ub, uc, ud, pair_ok & oka & okb & okc & okd)
             nre, nim = pre * zre - pim * zim, pre * zim + pim * zre
             wraps = wraps + jnp.where((zim > 0) & (pim >= 0) & (nim < 0), 1.0, 0.0)
             wraps = wraps - jnp.where((zim < 0) & (pim < 0) & (nim >= 0), 1.0, 0.0)
-            if not fast:  # keep |product| = 1 (fast factors have |z| = 1 already)
-                scale = jax.lax.rsqrt(jnp.maximum(nre * nre + nim * nim, tiny))
-                nre, nim = nre * scale, nim * scale
+            scale = jax.lax.rsqrt(jnp.maximum(nre * nre + nim * nim, tiny))  # keep |product| = 1
             if only == "linking":
                 dist = inf
             else:
-                dist = jnp.where(pair_ok, distance_sq(p1, d1, a, inv_a, a_ok, p3, p4), inf)
-            return nre, nim, wraps, jnp.minimum(dist_acc, dist), p4, ub, okb, uc, okc
+                dist = jnp.where(pair_ok, _distance_sq_row(p1, d1, a, inv_a, a_ok, p3, p4), inf)
+            return nre * scale, nim * scale, wraps, jnp.minimum(dist_acc, dist), p4, ub, okb, uc, okc
 
         carry = (one, zero, zero, dist_acc, p3, ua, oka, ud, okd)
-        pre, pim, wraps, dist_acc, *_ = _loop(l0, n_seg, l_body, carry, inner_unroll)
+        pre, pim, wraps, dist_acc, *_ = _loop(l0, n_seg, l_body, carry, unroll)
         row_omega = -2.0 * (jnp.arctan2(pim, pre) + two_pi * wraps)
         return omega_acc + row_omega, dist_acc
 
     n_k = n_seg - 2 if self_pairs else n_seg
     zeros = jnp.zeros(a_ref.shape[-1:], dtype)
-    return _loop(0, max(n_k, 0), k_body, (zeros, zeros + inf), outer_unroll)
+    return _loop(0, max(n_k, 0), k_body, (zeros, zeros + inf), unroll)
 
 
-def _grid_kernel(a_ref, b_ref, ma_ref, mb_ref, omega_ref, dist_ref, *, n_seg: int, unroll, fast, only):
+def _grid_kernel(a_ref, b_ref, ma_ref, mb_ref, omega_ref, dist_ref, *, n_seg: int, unroll: bool, only):
     """Program (i, j, q): arms i and j of environment block q. i < j walks the arm pair, i == j the
     arm's own non-adjacent pairs (writhe, self-clearance); i > j returns at once, unwritten."""
     i, j = pl.program_id(0), pl.program_id(1)
 
     def write(self_pairs):
-        opts = dict(n_seg=n_seg, self_pairs=self_pairs, unroll=unroll, fast=fast, only=only)
+        opts = dict(n_seg=n_seg, self_pairs=self_pairs, unroll=unroll, only=only)
         omega, dist = _walk(a_ref, b_ref, ma_ref, mb_ref, **opts)
         omega_ref[0, :] = omega
         dist_ref[0, :] = dist
@@ -242,7 +177,7 @@ def _rows(c: jax.Array) -> jax.Array:
     return jnp.transpose(c.reshape(e, m, v * 3), (1, 2, 0))
 
 
-def _run_grid(c, m, *, interpret: bool, block: int, num_warps: int | None, unroll, fast, only):
+def _run_grid(c, m, *, interpret: bool, block: int, num_warps: int | None, unroll: bool, only=None):
     """c: [E, N, V, 3]; m: [E, N, S] -> (omega, min dist^2), each [E, N, N]; valid for i <= j."""
     e, n, v, _ = c.shape
     n_seg = v - 1
@@ -257,7 +192,7 @@ def _run_grid(c, m, *, interpret: bool, block: int, num_warps: int | None, unrol
     out_spec = pl.BlockSpec((None, None, 1, block), lambda i, j, q: (i, j, 0, q))
     out_shape = jax.ShapeDtypeStruct((n, n, 1, e_pad), c.dtype)
     omega, dist = pl.pallas_call(
-        functools.partial(_grid_kernel, n_seg=n_seg, unroll=unroll, fast=fast, only=only),
+        functools.partial(_grid_kernel, n_seg=n_seg, unroll=unroll, only=only),
         grid=(n, n, e_pad // block),
         in_specs=[arm_i, arm_j, mask_i, mask_j],
         out_specs=[out_spec, out_spec],
@@ -276,19 +211,16 @@ def topology_features_kernel(
     interpret: bool = False,
     block: int = BLOCK_ENVS,
     num_warps: int | None = None,
-    unroll: bool | str = False,
-    fast: bool = False,
+    unroll: bool = False,
     only: str | None = None,
 ) -> _g.TopologyFeatures:
     """Same result as :func:`topology_features` through the Pallas kernel (GPU, or ``interpret``).
 
-    ``unroll``: walk the segment grid as straight-line code (True: Python-unrolled loops; "inner":
-    only the inner segment loop of arm pairs) instead of loops. ``fast``: the division-free,
-    shared-cross-product arithmetic (see :func:`_walk`); ``only``: one part alone, for benchmarks
-    (see :func:`_walk`). Accepts any leading batch shape; the batch
-    is flattened onto the kernel's vector lanes. The only work outside the kernel is one transpose
-    to the batch-minor layout and the symmetric assembly of its [N, N] outputs. Forward only: its
-    gradient is the XLA pass's (see features).
+    ``unroll``: walk the segment grid as straight-line code (Python-unrolled loops) instead of
+    loops. ``only``: one part alone, for benchmarks (see :func:`_walk`). Accepts any leading batch
+    shape; the batch is flattened onto the kernel's vector lanes. The only work outside the kernel is
+    one transpose to the batch-minor layout and the symmetric assembly of its [N, N] outputs. Forward
+    only: its gradient is the XLA pass's (see features).
     """
     c = _g._as_float(centerlines)
     batch, (n, v, _) = c.shape[:-3], c.shape[-3:]
@@ -300,7 +232,6 @@ def topology_features_kernel(
         block=block,
         num_warps=num_warps,
         unroll=unroll,
-        fast=fast,
         only=only,
     )
     upper = jnp.asarray(np.triu(np.ones((n, n), bool), 1))

@@ -41,9 +41,10 @@ eval: $(STAMP)
 	@test -n "$(RUN)" || { echo "usage: make eval RUN=runs/<algo>-<scenario>-<time> [EPISODES=100]" >&2; exit 2; }
 	$(BIN)/python -m tamarl_jax.train.eval $(RUN) --episodes $(EPISODES) $(ARGS)
 
-# Two workers, each test file whole on one (tests/conftest.py): the suite is compile-bound.
+# Two workers, each test file whole on one, heaviest first (tests/conftest.py): the suite is
+# compile-bound, and a file's compiled fixtures are then built once.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -n 2 --dist loadgroup tests
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder tests
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/topology.py $(ARGS)

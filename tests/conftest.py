@@ -23,19 +23,17 @@ jax.config.update(
 )
 
 
-# With pytest-xdist (``make test`` runs ``-n 2 --dist loadgroup``), every test file goes to one worker
-# whole, so module-scoped fixtures (compiled environments and training runs) are built once. Files that
-# share a session fixture share a group for the same reason. The files that compile the most run first,
-# so that the two workers finish close together (the scheduler hands out groups in collection order).
-_SHARED_GROUPS = {"test_obstacles.py": "scenario_runs", "test_scenarios.py": "scenario_runs"}
-_HEAVY_FIRST = ("test_training.py", "test_offpolicy.py", "test_obstacles.py", "test_scenarios.py")
+# ``make test`` runs ``-n 2 --dist loadfile --no-loadscope-reorder``: every test file goes to one
+# worker whole, so module- and session-scoped fixtures (compiled environments and training runs) are
+# built once; tests that share a session fixture share a file for the same reason. (``loadgroup`` with
+# ``xdist_group`` marks, used before, does not group under pytest 9 with xdist 3.8: xdist writes the
+# group into ``item._nodeid``, which pytest 9 no longer reads, so files were split over both workers
+# and their fixtures compiled twice.) The files that compile the most run first, so that the two
+# workers finish close together; ``--no-loadscope-reorder`` keeps this order instead of xdist's
+# most-tests-first.
+_HEAVY_FIRST = ("test_training.py", "test_offpolicy.py", "test_scenarios.py", "test_env.py")
 
 
 def pytest_collection_modifyitems(config, items):
-    import pytest
-
     rank = {name: i for i, name in enumerate(_HEAVY_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: file order otherwise
-    for item in items:
-        name = item.path.name
-        item.add_marker(pytest.mark.xdist_group(_SHARED_GROUPS.get(name, str(item.path))))

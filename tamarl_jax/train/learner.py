@@ -29,3 +29,13 @@ class Learner(NamedTuple):
     record: Callable[..., Any]
     update: Callable[..., Any]
     policy: Callable[..., Any]
+
+
+def check_hierarchy(hierarchy: bool, env) -> None:
+    """A learned high-level coordinator and the environment must agree: the env's ``learned``
+    coordinator waits for the learner's choices, and a learner's choices are ignored by any other."""
+    coordinator = env.cfg.coordinator
+    if coordinator == "learned" and not hierarchy:
+        raise ValueError("the env's coordinator is 'learned' but hierarchy=False: nothing would assign")
+    if hierarchy and coordinator != "learned":
+        raise ValueError(f"hierarchy=True needs the environment's coordinator 'learned', got {coordinator!r}")

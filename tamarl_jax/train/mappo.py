@@ -55,7 +55,7 @@ from tamarl_jax.envs import coordinator as co
 from tamarl_jax.envs.env import Action, MultiArmEnv
 from tamarl_jax.envs.observations import GLOBAL_BLOCKS, OBS_BLOCKS
 from tamarl_jax.train import buffer as buf
-from tamarl_jax.train.learner import Learner
+from tamarl_jax.train.learner import Learner, check_hierarchy
 from tamarl_jax.train.networks import MLP, select_by_type
 from tamarl_jax.train.normalize import (
     RunningStats,
@@ -181,14 +181,7 @@ def _categorical_entropy(log_probs):
 def make_mappo(cfg: MAPPOConfig, env: MultiArmEnv, num_envs: int, data_shards: int = 1) -> Learner:
     """The MAPPO / TA-MAPPO learner for ``env`` with ``num_envs`` environments per seed, their batch
     split over ``data_shards`` devices (minibatches are drawn within each device's share)."""
-    if env.cfg.coordinator == "learned" and not cfg.hierarchy:
-        raise ValueError(
-            "the environment's coordinator is 'learned' but hierarchy=False: nothing would assign"
-        )
-    if cfg.hierarchy and env.cfg.coordinator != "learned":
-        raise ValueError(
-            f"hierarchy=True needs the environment's coordinator 'learned', got {env.cfg.coordinator!r}"
-        )
+    check_hierarchy(cfg.hierarchy, env)
     # An environment may say which distribution its actions need (the JaxMARL adapter does; our arms,
     # which don't, take continuous commands).
     needed = getattr(env, "action_dist", "gaussian")

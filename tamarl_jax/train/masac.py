@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from tamarl_jax.envs.env import Action, MultiArmEnv
+from tamarl_jax.envs.env import MultiArmEnv
 from tamarl_jax.train import offpolicy as op
 from tamarl_jax.train import replay as rp
 from tamarl_jax.train.learner import Learner
@@ -252,25 +252,7 @@ def build_masac(cfg: MASACConfig, env: MultiArmEnv) -> tuple[Learner, dict]:
         cmd, _, _, _, choice = draw(state.actor.params, obs_n, env_state.obs, key)
         return cmd, choice.astype(jnp.int32)
 
-    def act(state, env_state, key):
-        k_policy, k_random = jax.random.split(key)
-        cmd, choice = choose(state, env_state, k_policy, False)
-        r_cmd, r_choice = spec.random_action(env_state.obs, k_random)
-        warm = rp.replay_size(state.replay) < cfg.learning_starts
-        cmd, choice = jnp.where(warm, r_cmd, cmd), jnp.where(warm, r_choice, choice)
-        return Action(commands=cmd, assign=choice - 1), dict(cmd=cmd, choice=choice)
-
-    def policy(state, env_state, key, deterministic: bool = True):
-        cmd, choice = choose(state, env_state, key, deterministic)
-        return Action(commands=cmd, assign=choice - 1)
-
-    learner = Learner(
-        init=init,
-        act=act,
-        record=op.make_record(spec, cfg),
-        update=op.make_update(spec, cfg, sgd_step),
-        policy=policy,
-    )
+    learner = op.make_learner(spec, cfg, init, choose, sgd_step)
     parts = dict(spec=spec, prep=prep, dist=dist, draw=draw, targets=targets, critic_loss=critic_loss,
                  actor_loss=actor_loss, sgd_step=sgd_step, target_entropy=target_entropy)  # fmt: skip
     return learner, parts

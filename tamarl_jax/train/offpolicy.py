@@ -42,9 +42,10 @@ import optax
 from flax import struct
 
 from tamarl_jax.envs import coordinator as co
-from tamarl_jax.envs.env import MultiArmEnv
+from tamarl_jax.envs.env import Action, MultiArmEnv
 from tamarl_jax.envs.observations import GLOBAL_BLOCKS, OBS_BLOCKS
 from tamarl_jax.train import replay as rp
+from tamarl_jax.train.learner import Learner, check_hierarchy
 from tamarl_jax.train.mappo import TOPOLOGY_GLOBAL, TOPOLOGY_OBS, Optimised
 from tamarl_jax.train.networks import ACTIVATIONS, KERNEL_INITS, MLP, select_by_type
 from tamarl_jax.train.normalize import RunningStats, init_stats, normalize, update_stats
@@ -269,14 +270,7 @@ class Spec:
     """Sizes, masks and layout slices of an environment that the off-policy learners close over."""
 
     def __init__(self, cfg: OffPolicyConfig, env: MultiArmEnv):
-        if env.cfg.coordinator == "learned" and not cfg.hierarchy:
-            raise ValueError(
-                "the environment's coordinator is 'learned' but hierarchy=False: nothing would assign"
-            )
-        if cfg.hierarchy and env.cfg.coordinator != "learned":
-            raise ValueError(
-                f"hierarchy=True needs the environment's coordinator 'learned', got {env.cfg.coordinator!r}"
-            )
+        check_hierarchy(cfg.hierarchy, env)
         if getattr(env, "action_dist", "gaussian") != "gaussian":
             raise ValueError("the off-policy learners act with continuous section commands only")
         self.n, self.t, self.c = env.num_agents, env.num_tasks, env.action_size_padded
@@ -517,6 +511,27 @@ def make_update(spec: Spec, cfg: OffPolicyConfig, sgd_step):
         return state.replace(updates=state.updates + 1), metrics
 
     return update
+
+
+def make_learner(spec: Spec, cfg: OffPolicyConfig, init, choose, sgd_step) -> Learner:
+    """The Learner of an off-policy algorithm from its own pieces: ``choose(state, env_state, key,
+    deterministic) -> (commands, choice)`` (choice 0 is "take nothing") and ``sgd_step``. Exploration
+    is uniform over valid actions until the replay holds ``learning_starts`` transitions."""
+
+    def act(state, env_state, key):
+        k_policy, k_random = jax.random.split(key)
+        cmd, choice = choose(state, env_state, k_policy, False)
+        r_cmd, r_choice = spec.random_action(env_state.obs, k_random)
+        warm = rp.replay_size(state.replay) < cfg.learning_starts
+        cmd, choice = jnp.where(warm, r_cmd, cmd), jnp.where(warm, r_choice, choice)
+        return Action(commands=cmd, assign=choice - 1), dict(cmd=cmd, choice=choice)
+
+    def policy(state, env_state, key, deterministic: bool = True):
+        cmd, choice = choose(state, env_state, key, deterministic)
+        return Action(commands=cmd, assign=choice - 1)
+
+    return Learner(init=init, act=act, record=make_record(spec, cfg), update=make_update(spec, cfg, sgd_step),
+                   policy=policy)  # fmt: skip
 
 
 def prepare_batch(spec: Spec, prep, state: OffPolicyState, items):

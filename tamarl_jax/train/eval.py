@@ -6,6 +6,10 @@ Restores the run's latest checkpoint, runs ``--episodes`` fresh episodes per see
 action (``--stochastic``: sampled), and writes ``eval-<checkpoint step>.json`` into the run folder:
 the study's columns per seed and their mean and std. ``--video`` renders seed 0's first episode to
 ``eval-<step>.mp4`` (headless MuJoCo rendering; see :mod:`tamarl_jax.envs.render`).
+
+Its episodes are drawn from their own key (the run's seed folded with 20000), not the one of the
+trainer's final evaluation (10000): ``make eval`` is a second, independent sample of episodes, so
+its numbers differ from ``summary.json``'s by sampling noise. Run twice, it gives the same numbers.
 """
 
 from __future__ import annotations

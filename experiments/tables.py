@@ -2,6 +2,7 @@
 
     python experiments/tables.py main --scenarios simple complex --seeds 3
     python experiments/tables.py ablation --scenarios complex --seeds 3 -- --updates 400
+    python experiments/tables.py ablation --ta ta_masac --scenarios complex --seeds 3
     python experiments/tables.py main --algos mappo ta_mappo --scenarios simple -- --num-envs 64
 
 Arguments after ``--`` go to every run's config (the same syntax as ``make train ARGS=...``). Each row
@@ -13,15 +14,15 @@ How the study's tables are read here (see ../shared/README.md of the project bri
 
 - Baselines run the safety layer in ``monitor`` mode (they report would-be interventions as
   Saf.Int.), TA variants in ``active`` mode; the presets do this.
-- Ablation rows switch one TA-MAPPO component off at a time. The study's row named
+- Ablation rows switch one component of a TA learner (``--ta``: TA-MAPPO, TA-MASAC or TA-MADDPG)
+  off at a time, and add its base algorithm. The study's row named
   "Topology-Aware" (three check marks) is the model *without* topology awareness; "Safety
   Replacement" is "Action Safety Avoidance", "Hierarchical Control" is "Heterogeneous Control".
   Without topology awareness there is no cost critic, so the dual pool (which feeds it) is off too.
 - Idle (%) is the share of arm-steps idle while work is pending (docs/environment.md).
 
-Only MAPPO and TA-MAPPO are trainable today; the other algorithms of the main table (HAPPO, MASAC,
-FACMAC, MAAC, MADDPG, QDDPG, the TA-MASAC / TA-MADDPG variants, RRT*+Greedy) are refused by the
-config with the issue that will bring them.
+MAPPO, MASAC, MADDPG and their TA variants are trainable; the other algorithms of the main table
+(HAPPO, FACMAC, MAAC, QDDPG, RRT*+Greedy) are refused by the config, which names them as planned.
 """
 
 from __future__ import annotations
@@ -45,19 +46,22 @@ from tamarl_jax.train.trainer import train_run
 
 COLUMNS = (("ent_pct", "Ent.(%)"), ("safint_pct", "Saf.Int.(%)"), ("succ_pct", "Succ.(%)"),
            ("idle_pct", "Idle(%)"), ("return", "return"))  # fmt: skip
-ABLATION = {  # row -> (algo, extra CLI arguments)
-    "TA-MAPPO (full)": ("ta_mappo", []),
-    "without topology awareness": ("ta_mappo", ["--learner.no-topology", "--learner.no-dual-pool"]),
-    "without dual experience pool": ("ta_mappo", ["--learner.no-dual-pool"]),
-    "without safety replacement": ("ta_mappo", ["--safety", "monitor"]),
-    "without hierarchical control": ("ta_mappo", ["--learner.no-hierarchy"]),
-    "base MAPPO": ("mappo", []),
+TA_ALGOS = ("ta_mappo", "ta_masac", "ta_maddpg")
+ABLATION = {  # row -> extra CLI arguments of the TA learner's run
+    "full": [],
+    "without topology awareness": ["--learner.no-topology", "--learner.no-dual-pool"],
+    "without dual experience pool": ["--learner.no-dual-pool"],
+    "without safety replacement": ["--safety", "monitor"],
+    "without hierarchical control": ["--learner.no-hierarchy"],
 }
 
 
-def rows_of(table: str, algos: list[str]) -> dict[str, tuple[str, list[str]]]:
+def rows_of(table: str, algos: list[str], ta: str = "ta_mappo") -> dict[str, tuple[str, list[str]]]:
+    """Row name -> (algorithm, extra CLI arguments)."""
     if table == "ablation":
-        return ABLATION
+        base = ta.removeprefix("ta_")
+        rows = {f"{ta.upper().replace('_', '-')} {name}": (ta, flags) for name, flags in ABLATION.items()}
+        return rows | {f"base {base.upper()}": (base, [])}
     return {a: (a, []) for a in algos}
 
 
@@ -86,12 +90,14 @@ def main(argv=None):
     own = argv[: argv.index("--")] if "--" in argv else argv
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("table", choices=("main", "ablation"))
-    ap.add_argument("--algos", nargs="+", default=["mappo", "ta_mappo"])
+    ap.add_argument("--algos", nargs="+", default=["mappo", "ta_mappo", "masac", "ta_masac", "maddpg",
+                                                   "ta_maddpg"])  # fmt: skip
+    ap.add_argument("--ta", choices=TA_ALGOS, default="ta_mappo", help="the TA learner of the ablation table")
     ap.add_argument("--scenarios", nargs="+", default=["simple", "medium", "complex"])
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--out", default="experiments/results")
     args = ap.parse_args(own)
-    rows = rows_of(args.table, args.algos)
+    rows = rows_of(args.table, args.algos, args.ta)
     configs = []  # validate every row before the first run starts
     for scenario in args.scenarios:
         for name, (algo, flags) in rows.items():

@@ -170,15 +170,18 @@ def test_ablation_rows_switch_off_one_component_each():
     sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "experiments"))
     from tables import rows_of
 
-    got = {}
-    for name, (algo, flags) in rows_of("ablation", []).items():
-        cfg, _ = parse(["--algo", algo, *flags])
-        got[name] = (cfg.safety, cfg.learner.topology, cfg.learner.dual_pool, cfg.learner.hierarchy)
-    assert got == {
-        "TA-MAPPO (full)": ("active", True, True, True),
-        "without topology awareness": ("active", False, False, True),
-        "without dual experience pool": ("active", True, False, True),
-        "without safety replacement": ("monitor", True, True, True),
-        "without hierarchical control": ("active", True, True, False),
-        "base MAPPO": ("monitor", False, False, False),
-    }
+    for ta in ("ta_mappo", "ta_masac", "ta_maddpg"):
+        got = {}
+        for name, (algo, flags) in rows_of("ablation", [], ta).items():
+            cfg, _ = parse(["--algo", algo, *flags])
+            lc = cfg.learner
+            got[name] = (cfg.algo, cfg.safety, lc.topology, lc.dual_pool, lc.hierarchy)
+        t, b = ta.upper().replace("_", "-"), ta.removeprefix("ta_")
+        assert got == {
+            f"{t} full": (ta, "active", True, True, True),
+            f"{t} without topology awareness": (ta, "active", False, False, True),
+            f"{t} without dual experience pool": (ta, "active", True, False, True),
+            f"{t} without safety replacement": (ta, "monitor", True, True, True),
+            f"{t} without hierarchical control": (ta, "active", True, True, False),
+            f"base {b.upper()}": (b, "monitor", False, False, False),
+        }, ta

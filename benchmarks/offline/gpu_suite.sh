@@ -2,7 +2,7 @@
 # The GPU measurements of benchmarks/RESULTS.md in one batched command, each stage under its own time
 # limit, writing what it measured to $OUT (default ./gpu_out) as soon as it is done:
 #
-#     STAGES="info env envstep parts trainbench runs" bash benchmarks/offline/gpu_suite.sh
+#     STAGES="info env envstep parts sweep trainbench runs" bash benchmarks/offline/gpu_suite.sh
 #
 # Needs the site tarball of pack_site.sh at $SITE_TAR (default .whl/site.tar.xz) unless the packages
 # are installed. Stage settings are environment variables (defaults in the case arms below), e.g.
@@ -35,6 +35,10 @@ envstep) stage envstep "${T_STEP:-260}" python3 $B/env_step.py --scenarios ${STE
        --batches ${STEP_B:-16384} --variants ${STEP_V:-physics full topology} --json "$OUT/env_step.json" ;;
 parts) stage parts "${T_PARTS:-240}" bash -c "cd $B && python3 env_step_parts.py --scenario ${PARTS_S:-complex} \
        --batch ${PARTS_B:-16384} --steps 10 --warm 10 --repeats 2 --json $OUT/parts.json" ;;
+sweep) for kv in ${SWEEP_SETS:-jacobian=dense eulerdamp=false iterations=1}; do  # one physics option at a time
+        stage "sweep_$kv" "${T_SWEEP:-60}" python3 $B/env.py --engines mjx --scenarios ${SWEEP_S:-simple} \
+          --batches ${ENV_B:-16384} --contacts on --repeats 3 --set "$kv" --json "$OUT/sweep_${kv//=/_}.json"
+      done ;;
 trainbench) stage trainbench "${T_TB:-200}" python3 $B/train.py --algos ${TB_A:-ta_mappo mappo} --scenarios simple \
        --batches ${TB_B:-1024} --rollout 64 --updates 2 --repeats 2 --json "$OUT/train.json" ;;
 runs) for a in ${ALGOS:-ta_mappo mappo}; do

@@ -25,6 +25,7 @@ state, or ``jax.eval_shape`` of the init): static (non-pytree) fields come from 
 from __future__ import annotations
 
 import os
+import shutil
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -188,6 +189,12 @@ class Checkpointer:
         if max_to_keep < 1:
             raise ValueError(f"max_to_keep must be >= 1, not {max_to_keep}")
         self.directory = Path(run_dir).resolve() / CHECKPOINT_DIR
+        # Leftovers of a crash mid-save go first, synchronously: orbax's own cleanup
+        # (cleanup_tmp_directories) runs in a background future, so a restarted run could still see
+        # them right after opening (a test caught it in 2 of 6 runs beside other test files).
+        if self.directory.is_dir():
+            for leftover in self.directory.glob("*.orbax-checkpoint-tmp*"):
+                shutil.rmtree(leftover, ignore_errors=True)
         options = ocp.CheckpointManagerOptions(
             max_to_keep=max_to_keep,
             create=True,

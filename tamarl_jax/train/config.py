@@ -119,7 +119,13 @@ def preset(algo: str, scenario: str = "simple", gpu: bool | None = None) -> Trai
     switches = dict(topology=ta, dual_pool=ta, hierarchy=ta)
     cls = LEARNER_CONFIGS[algo]
     if cls is MAPPOConfig:
-        learner = MAPPOConfig(**switches)
+        # Minibatches of 2 environments' rollouts on the CPU, 64 on the GPU. With MAPPOConfig's default
+        # of 2 minibatches, a GPU update took 10 gradient steps on 65k transitions: over 6.55M steps per
+        # seed the policy moved by an approximate KL of 0.002 per update and its action std stayed at
+        # 0.61 (benchmarks/RESULTS.md). On the CPU, TA-MAPPO at 32 envs x 32 steps x 150 updates
+        # (2 seeds) completed 1.00 task per episode with 16 minibatches against 0.34 with 2
+        # (experiments/README.md); the GPU preset's 16 is not yet measured on a GPU.
+        learner = MAPPOConfig(**switches, minibatches=16 if gpu else 8)
         size = (
             dict(num_envs=1024, rollout_steps=64, updates=200, updates_per_chunk=10, eval_episodes=256)
             if gpu

@@ -81,25 +81,24 @@ def kernel_variant(options: dict):
     return run
 
 
-def max_abs_diff(fn, ref_fn, x) -> float:
-    """Largest |difference| from the reference pass over every output (finite entries)."""
-    out, ref = jax.jit(fn)(x), jax.jit(ref_fn)(x)
+def max_abs_diff(out, ref) -> float:
+    """Largest |difference| of a pass's outputs from the reference pass's (finite entries)."""
     diffs = [jnp.max(jnp.where(jnp.isfinite(r), jnp.abs(o - r), 0.0)) for o, r in zip(out, ref, strict=True)]
     return float(max(diffs))
 
 
-def time_fn(fn, x, reps: int) -> tuple[float, float]:
-    """(compile seconds, median run seconds) of a jitted fn, timed with block_until_ready."""
+def time_fn(fn, x, reps: int) -> tuple[float, float, object]:
+    """(compile seconds, median run seconds, outputs) of a jitted fn, timed with block_until_ready."""
     t0 = time.perf_counter()
     compiled = jax.jit(fn).lower(x).compile()
     compile_s = time.perf_counter() - t0
-    jax.block_until_ready(compiled(x))  # warm-up
+    out = jax.block_until_ready(compiled(x))  # warm-up
     runs = []
     for _ in range(reps):
         t0 = time.perf_counter()
         jax.block_until_ready(compiled(x))
         runs.append(time.perf_counter() - t0)
-    return compile_s, statistics.median(runs)
+    return compile_s, statistics.median(runs), out
 
 
 def segment_pairs(n_arms: int, n_seg: int) -> int:
@@ -139,18 +138,21 @@ def main(argv=None) -> list[dict]:
         for s in args.segments:
             for b in args.batches:
                 x = random_centerlines(key, b, n, s, dtype)
-                passes = [("xla", fused_pass)]
+                passes, ref = [("xla", fused_pass)], None
                 passes += [("kernel", kernel_pass)] if args.kernel else []
                 passes += [("naive", naive_pass)] if args.naive else []
                 passes += [(v, kernel_variant(KERNEL_VARIANTS[v])) for v in args.kernel_variants]
                 for name, fn in passes:
                     try:
-                        comp, run = time_fn(fn, x, reps)
+                        comp, run, out = time_fn(fn, x, reps)
                     except Exception as err:  # a pass that cannot run here (e.g. the kernel on CPU)
                         msg = f"{type(err).__name__}: {str(err)[:70]}"
                         print(f"{name:>15} {n:>3} {s:>3} {b:>6} failed: {msg}")
                         continue
-                    diff = max_abs_diff(fn, fused_pass, x) if name != "xla" else 0.0
+                    if name == "xla":  # first in every group: the reference of the kernel rows
+                        ref = out
+                    # The naive pass returns (linking with self-pair diagonal, writhe): not comparable.
+                    diff = float("nan") if name == "naive" or ref is None else max_abs_diff(out, ref)
                     pairs = segment_pairs(n, s) * b
                     row = dict(
                         pass_=name, arms=n, segments=s, batch=b, compile_s=comp, ms_per_call=run * 1e3,

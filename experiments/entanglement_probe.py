@@ -32,17 +32,9 @@ from jax import lax  # noqa: E402
 import tamarl_jax  # noqa: E402,F401  (XLA flags before jax starts)
 from tamarl_jax.envs import make_env  # noqa: E402
 from tamarl_jax.topology.braids import word_length  # noqa: E402
+from tamarl_jax.train.config import parse_literal  # noqa: E402
 
 QUANTILES = (0.5, 0.9, 0.99, 0.999, 1.0)
-
-
-def parse_value(v: str):
-    for cast in (int, float):
-        try:
-            return cast(v)
-        except ValueError:
-            pass
-    return {"true": True, "false": False}.get(v.lower(), v)
 
 
 def criteria_rollout(env, batch: int, steps: int, key):
@@ -70,11 +62,12 @@ def main(argv=None) -> dict:
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--steps", type=int, default=400, help="control steps per environment")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--env", nargs="*", default=[], metavar="KEY=VALUE", help="EnvConfig overrides")
+    ap.add_argument("--env", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="EnvConfig overrides, parsed as make train's --env")  # fmt: skip
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
 
-    overrides = {k: parse_value(v) for k, v in (p.split("=", 1) for p in args.env)}
+    overrides = {k: parse_literal(v) for k, v in (p.split("=", 1) for p in args.env)}
     env = make_env(args.scenario, safety="monitor", coordinator="learned", **overrides)
     t0 = time.perf_counter()
     run = jax.jit(lambda k: criteria_rollout(env, args.batch, args.steps, k))

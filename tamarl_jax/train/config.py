@@ -190,17 +190,21 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     return cfg
 
 
-def env_overrides(cfg: TrainConfig) -> dict:
-    """EnvConfig overrides of a training config: the preset's safety mode and coordinator, and the
-    ``env`` strings parsed as Python literals where they are ones (``"200"`` -> 200)."""
+def parse_literal(value: str):
+    """A command-line string as the Python literal it spells (``"200"`` -> 200, ``"0.5"`` -> 0.5,
+    ``"True"`` -> True), or the string itself."""
     import ast
 
-    out = {}
-    for k, v in cfg.env.items():
-        try:
-            out[k] = ast.literal_eval(v)
-        except (ValueError, SyntaxError):
-            out[k] = v
+    try:
+        return ast.literal_eval(value)
+    except (ValueError, SyntaxError):
+        return value
+
+
+def env_overrides(cfg: TrainConfig) -> dict:
+    """EnvConfig overrides of a training config: the preset's safety mode and coordinator, and the
+    ``env`` strings parsed as Python literals where they are ones (:func:`parse_literal`)."""
+    out = {k: parse_literal(v) for k, v in cfg.env.items()}
     out["safety"] = cfg.safety
     out["coordinator"] = "learned" if cfg.learner.hierarchy else "greedy"
     return out

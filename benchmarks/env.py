@@ -55,8 +55,8 @@ from mujoco import mjx, rollout
 from tamarl_jax.envs import scene
 
 COLUMNS = (
-    ("scenario", 8), ("contacts", 8), ("batch", 6), ("engine", 9), ("compile s", 9),
-    ("physics steps/s", 15), ("speedup", 7), ("others", 6),
+    ("scenario", 8), ("options", 24), ("contacts", 8), ("batch", 6), ("engine", 9), ("compile s", 9),
+    ("physics steps/s", 15), ("speedup", 7), ("others", 6), ("pen. mm", 7),
 )  # fmt: skip
 
 
@@ -120,8 +120,12 @@ def time_mjx(compiled, make, ctrl: np.ndarray, repeats: int, min_time: float) ->
     best = best_of(call, repeats, min_time)
     contact = getattr(getattr(d, "_impl", None), "contact", None)
     slots = int(contact.dist.shape[-1]) if contact is not None else -1
-    active = int((np.asarray(contact.dist) < 0).sum(-1).max()) if slots > 0 else 0
-    extras = dict(contact_slots=slots, max_active_contacts=active, finite=bool(np.isfinite(d.qpos).all()))
+    dist = np.asarray(contact.dist) if slots > 0 else np.zeros((1, 0))
+    active = int((dist < 0).sum(-1).max()) if slots > 0 else 0
+    # deepest penetration at the end of the last call (a solver-fidelity check when options change)
+    depth_mm = float(max(0.0, -dist.min()) * 1e3) if slots > 0 else 0.0
+    extras = dict(contact_slots=slots, max_active_contacts=active, max_penetration_mm=depth_mm,
+                  finite=bool(np.isfinite(d.qpos).all()))  # fmt: skip
     return best, extras
 
 
@@ -244,7 +248,9 @@ def _row_line(r: dict) -> str:
     speed = "-" if r["speedup"] is None else f"{r['speedup']:.2f}x"
     other = "-" if r["other_cores"] is None else f"{r['other_cores']:.2f}"
     rate = f"{r['steps_per_s']:,.0f}"
-    vals = (r["scenario"], r["contacts"], r["batch"], r["engine"], comp, rate, speed, other)
+    pen = f"{r['max_penetration_mm']:.1f}" if "max_penetration_mm" in r else "-"
+    vals = (r["scenario"], r["options"], r["contacts"], r["batch"], r["engine"], comp, rate, speed, other,
+            pen)  # fmt: skip
     return " ".join(f"{str(x):>{w}}" for x, (_, w) in zip(vals, COLUMNS, strict=True))
 
 
@@ -263,10 +269,14 @@ def main(argv=None) -> dict:
     ap.add_argument("--c-chunk", type=int, default=2048, help="environments per mujoco.rollout call")
     ap.add_argument("--cache", action="store_true", help="keep JAX's persistent compilation cache on")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="SceneConfig overrides")
+    ap.add_argument("--sweep", nargs="+", default=["default"], metavar="K=V[,K=V]",
+                    help="option sets, each timed as its own case on top of --set ('default': none), e.g. "
+                         "--sweep default jacobian=dense solver=Newton,iterations=1")  # fmt: skip
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None, help="write {meta, rows} to this JSON file")
     args = ap.parse_args(argv)
     args.overrides = parse_overrides(args.set)
+    sweep = {label: parse_overrides([] if label == "default" else label.split(",")) for label in args.sweep}
     if not args.cache:
         jax.config.update("jax_enable_compilation_cache", False)
 
@@ -284,22 +294,24 @@ def main(argv=None) -> dict:
         flush=True,
     )
 
-    cases = []  # (scenario, contacts, batch, model, index)
+    cases = []  # (scenario, options label, contacts, batch, model, index)
     for name in args.scenarios:
-        for c in args.contacts:
-            cfg = scene.make_scene_config(name, arm_obstacle_contacts=c == "on", **args.overrides)
-            model, index = scene.build_model(cfg)
-            cases += [(name, c, b, model, index) for b in args.batches]
+        for label, opts in sweep.items():
+            for c in args.contacts:
+                opts_all = {**args.overrides, **opts}
+                cfg = scene.make_scene_config(name, arm_obstacle_contacts=c == "on", **opts_all)
+                model, index = scene.build_model(cfg)
+                cases += [(name, label, c, b, model, index) for b in args.batches]
 
-    compiled = {}  # (scenario, contacts, batch) -> (executable, data maker, compile s)
+    compiled = {}  # (scenario, options, contacts, batch) -> (executable, data maker, compile s)
     if "mjx" in args.engines and args.compile_workers > 1:  # all compiles first, several at a time
         t_all = time.perf_counter()
         print(f"# compiling {len(cases)} MJX programs, {args.compile_workers} at a time", file=sys.stderr)
         with concurrent.futures.ThreadPoolExecutor(args.compile_workers) as pool:
             futures = {}
-            for name, c, b, model, _ in cases:
+            for name, label, c, b, model, _ in cases:
                 lowered, make, lower_s = lower_mjx(model, b, args.steps)  # tracing holds the GIL: serial
-                futures[name, c, b] = (pool.submit(_compile, lowered, lower_s), make)
+                futures[name, label, c, b] = (pool.submit(_compile, lowered, lower_s), make)
             for key, (fut, make) in futures.items():
                 exe, secs = fut.result()
                 compiled[key] = (exe, make, secs)
@@ -307,10 +319,10 @@ def main(argv=None) -> dict:
 
     print(" ".join(f"{name:>{w}}" for name, w in COLUMNS), flush=True)
     rows = []
-    for name, c, b, model, index in cases:
+    for name, label, c, b, model, index in cases:
         ctrl = _commands(index, b, args.seed)
-        base = dict(scenario=name, contacts=c, batch=b, steps=args.steps, nv=model.nv, nu=model.nu,
-                    device=device)  # fmt: skip
+        base = dict(scenario=name, options=label, contacts=c, batch=b, steps=args.steps, nv=model.nv,
+                    nu=model.nu, device=device)  # fmt: skip
         pair = {}
         if "c-rollout" in args.engines:
             with OtherCPU() as other:
@@ -322,11 +334,12 @@ def main(argv=None) -> dict:
             pair["c-rollout"] = dict(base, engine="c-rollout", compile_s=None, steps_per_s=rate, speedup=None,
                                      **extra)  # fmt: skip
         if "mjx" in args.engines:
-            if (name, c, b) not in compiled:  # one at a time: compile right before timing
+            key = (name, label, c, b)
+            if key not in compiled:  # one at a time: compile right before timing
                 lowered, make, lower_s = lower_mjx(model, b, args.steps)
                 exe, secs = _compile(lowered, lower_s)
-                compiled[name, c, b] = (exe, make, secs)
-            exe, make, comp = compiled[name, c, b]
+                compiled[key] = (exe, make, secs)
+            exe, make, comp = compiled[key]
             with OtherCPU() as other:
                 sec, extra = time_mjx(exe, make, ctrl, args.repeats, args.min_time)
             extra["other_cores"] = other.cores
@@ -334,12 +347,13 @@ def main(argv=None) -> dict:
             ref = pair.get("c-rollout")
             pair["mjx"] = dict(base, engine="mjx", compile_s=comp, steps_per_s=rate,
                                speedup=rate / ref["steps_per_s"] if ref else None, **extra)  # fmt: skip
-            del compiled[name, c, b]  # free the executable
+            del compiled[key]  # free the executable
         for eng in ("mjx", "c-rollout"):
             if eng in pair:
                 rows.append(pair[eng])
                 print(_row_line(pair[eng]), flush=True)
-    bad = [f"{r['scenario']}/{r['contacts']}/{r['batch']}/{r['engine']}" for r in rows if not r["finite"]]
+    bad = [f"{r['scenario']}/{r['options']}/{r['contacts']}/{r['batch']}/{r['engine']}" for r in rows
+           if not r["finite"]]  # fmt: skip
     if bad:
         print(f"# WARNING: non-finite state in {bad}", flush=True)
     meta["loadavg_end"] = _loadavg()

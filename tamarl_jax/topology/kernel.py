@@ -198,6 +198,7 @@ def _run_grid(c, m, *, interpret: bool, block: int, num_warps: int | None, unrol
         out_specs=[out_spec, out_spec],
         out_shape=[out_shape, out_shape],
         interpret=interpret,
+        name="topology_grid",  # the kernel's name in profilers (ncu -k regex:topology_grid)
         compiler_params=None if (interpret or num_warps is None) else _triton_params(num_warps),
     )(rows, rows, mask_rows, mask_rows)
     back = lambda x: jnp.transpose(x[:, :, 0, :e], (2, 0, 1))

@@ -64,6 +64,7 @@ def kernel_pass(c):
 # are in commit 0fa8742.)
 KERNEL_VARIANTS = {
     "k_v3": {},
+    "k_nofma": dict(fma=False),  # every a * b + c as FMUL + FADD (kernel v3 before fused multiply-adds)
     "k_w2": dict(num_warps=2),
     "k_w8_b256": dict(num_warps=8, block=256),
     "k_link_only": dict(only="linking"),  # breakdown: not the full result
@@ -79,6 +80,29 @@ def kernel_variant(options: dict):
         return f.linking, f.writhe, f.clearance
 
     return run
+
+
+def kernel_parts(x, reps: int) -> list[tuple[str, float, float]]:
+    """(part, compile s, median s) of the kernel path's three stages, each timed alone on the
+    previous stage's outputs: layout change in, the Pallas launch, the symmetric assembly out."""
+    from tamarl_jax.topology import kernel as K
+
+    v = x.shape[2]
+    m = jnp.ones(x.shape[:2] + (v - 1,), bool)
+    cpu = jax.default_backend() == "cpu"  # Pallas' interpreter there (slow; a check of the plumbing)
+    opts = dict(interpret=cpu, block=K.BLOCK_ENVS, num_warps=None, unroll=False, only=None, fma=not cpu)
+    prepared = jax.jit(lambda x: K._prepare(x, m, K.BLOCK_ENVS))(x)
+    launched = jax.jit(lambda a: K._launch(*a, **opts))(prepared)
+    stages = [
+        ("k_prepare", lambda x: K._prepare(x, m, K.BLOCK_ENVS), x),
+        ("k_launch", lambda a: K._launch(*a, **opts), prepared),
+        ("k_assemble", lambda a: K._assemble(*a, x.shape[0]), launched),
+    ]
+    out = []
+    for name, fn, arg in stages:
+        comp, run, _ = time_fn(fn, arg, reps)
+        out.append((name, comp, run))
+    return out
 
 
 def max_abs_diff(out, ref) -> float:
@@ -118,6 +142,7 @@ def main(argv=None) -> list[dict]:
         "--kernel-variants", nargs="*", default=[], choices=sorted(KERNEL_VARIANTS),
         help="also time these kernel variants (GPU only), with their max |difference| from the XLA pass",
     )  # fmt: skip
+    p.add_argument("--kernel-parts", action="store_true", help="time the kernel path's stages alone (GPU)")
     p.add_argument("--x64", action="store_true", help="float64 instead of float32")
     p.add_argument("--json", type=str, default=None, help="write the rows to this JSON file")
     args = p.parse_args(argv)
@@ -165,6 +190,11 @@ def main(argv=None) -> list[dict]:
                         f"{row['us_per_env']:>8.3f} {row['gpairs_per_s']:>9.3f} {diff:>10.2e}",
                         flush=True,
                     )
+                if args.kernel_parts:
+                    for name, comp, run in kernel_parts(x, reps):
+                        rows.append(dict(pass_=name, arms=n, segments=s, batch=b, compile_s=comp,
+                                         ms_per_call=run * 1e3, device=device))  # fmt: skip
+                        print(f"{name:>15} {n:>3} {s:>3} {b:>6} {comp:>9.2f} {run * 1e3:>9.3f}", flush=True)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(rows, f, indent=1)

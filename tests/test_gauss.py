@@ -459,6 +459,9 @@ def test_unrolled_kernel_equals_the_looped_kernel_in_the_interpreter():
     clear = topology_features_kernel(arms, mask, interpret=True, block=8, only="clearance")
     for name, part in (("linking", link), ("writhe", link), ("clearance", clear)):
         np.testing.assert_allclose(getattr(part, name), getattr(ref, name), atol=1e-6, err_msg=name)
+    # Fused multiply-adds are inline PTX: the interpreter must refuse them rather than run without.
+    with pytest.raises(ValueError, match="fma"):
+        topology_features_kernel(arms, mask, interpret=True, block=8, fma=True)
 
 
 def _pallas_grids(jaxpr) -> list[tuple]:

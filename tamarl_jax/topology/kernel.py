@@ -30,48 +30,94 @@ from tamarl_jax.topology import gauss as _g
 BLOCK_ENVS = 128  # environments per program (vector lanes); a power of two, as Triton needs
 
 
-def _unit_fast(v: _g.Vec) -> tuple[_g.Vec, jax.Array]:
-    """Unit vector without per-component selects: a zero vector stays (near) zero, flagged."""
-    sq = _g._dot(v, v)
-    ok = sq > _g._tiny(sq.dtype)
-    inv = jax.lax.rsqrt(jnp.where(ok, sq, 1.0))
-    return (v[0] * inv, v[1] * inv, v[2] * inv), ok
+def _fma_ptx(a, b, c):
+    """a * b + c as one fused multiply-add (PTX ``fma.rn.f32``): one rounding, one instruction.
 
+    Why inline PTX: the kernel's Triton code, as compiled through XLA, keeps every ``a * b + c`` as a
+    separate FMUL and FADD (ncu on an H100: 656M unfused FP32 instructions against 5M FFMA, two
+    thirds of all the kernel issued, with issue slots 85% busy). ptxas folds negated operands into
+    the FFMA, so ``fma(x, y, -(u * v))`` is two instructions, not three.
+    """
+    from jax.experimental.pallas import triton as pl_triton
 
-def _corner_factor(a, b, c, d, ok):
-    """(re, im) of the quadrilateral's two Van Oosterom-Strackee triangles, multiplied; (1, 0) if
-    the pair is masked or degenerate, so that it is neutral in a running product."""
-    ac = _g._dot(a, c)
-    n1, d1 = _g._triple(a, b, c), 1.0 + _g._dot(a, b) + ac + _g._dot(b, c)
-    n2, d2 = _g._triple(a, c, d), 1.0 + ac + _g._dot(a, d) + _g._dot(c, d)
-    re = d1 * d2 - n1 * n2
-    im = d1 * n2 + d2 * n1
-    eps = jnp.finfo(re.dtype).eps
-    through = (re < 0.0) & (jnp.abs(im) <= 64.0 * eps * jnp.abs(re))
-    valid = ok & ~through & (re * re + im * im > _g._tiny(re.dtype))
-    return jnp.where(valid, re, 1.0), jnp.where(valid, im, 0.0)
-
-
-def _distance_sq_row(p1, d1, a, inv_a, a_ok, p3, p4):
-    """Squared segment distance with the first segment's terms (d1, |d1|^2, 1/|d1|^2) hoisted out
-    of the inner loop; same clamping as :func:`gauss._segment_distance_sq`."""
-    tiny = _g._tiny(a.dtype)
-    d2, r = _g._sub(p4, p3), _g._sub(p1, p3)
-    e = _g._dot(d2, d2)
-    e_ok = e > tiny
-    inv_e = jnp.where(e_ok, 1.0 / jnp.where(e_ok, e, 1.0), 0.0)
-    b, c, f = _g._dot(d1, d2), _g._dot(d1, r), _g._dot(d2, r)
-    denom = a * e - b * b
-    par = denom <= 1e-6 * a * e + tiny
-    s = jnp.where(par, 0.0, jnp.clip((b * f - c * e) / jnp.where(par, 1.0, denom), 0.0, 1.0))
-    s = jnp.where(a_ok, s, 0.0)
-    t = (b * s + f) * inv_e
-    s = jnp.where(
-        t < 0.0, jnp.clip(-c * inv_a, 0.0, 1.0), jnp.where(t > 1.0, jnp.clip((b - c) * inv_a, 0.0, 1.0), s)
+    (out,) = pl_triton.elementwise_inline_asm(
+        "fma.rn.f32 $0, $1, $2, $3;",
+        args=[a, b, c],
+        constraints="=f,f,f,f",
+        pack=1,
+        result_shape_dtypes=[jax.ShapeDtypeStruct(a.shape, a.dtype)],
     )
-    t = jnp.clip(t, 0.0, 1.0)
-    gap = tuple(r[i] + s * d1[i] - t * d2[i] for i in range(3))
-    return _g._dot(gap, gap)
+    return out
+
+
+def _fma_plain(a, b, c):
+    """a * b + c in two roundings (Pallas' interpreter on CPU, float64, and the reference)."""
+    return a * b + c
+
+
+class _Ops:
+    """Vector arithmetic of the kernel on (x, y, z) tuples, every product-sum through ``fma``."""
+
+    def __init__(self, fma):
+        self.fma = fma
+
+    def dot(self, p, q, add=None):
+        """p . q (+ add), two FMA and one multiply (or three FMA with ``add``)."""
+        f = self.fma
+        last = p[2] * q[2] if add is None else f(p[2], q[2], add)
+        return f(p[0], q[0], f(p[1], q[1], last))
+
+    def cross(self, p, q):
+        f = self.fma
+        return (f(p[1], q[2], -(p[2] * q[1])), f(p[2], q[0], -(p[0] * q[2])), f(p[0], q[1], -(p[1] * q[0])))
+
+    def triple(self, a, b, c):
+        return self.dot(a, self.cross(b, c))
+
+    def unit(self, v):
+        """Unit vector without per-component selects: a zero vector stays (near) zero, flagged."""
+        sq = self.dot(v, v)
+        ok = sq > _g._tiny(sq.dtype)
+        inv = jax.lax.rsqrt(jnp.where(ok, sq, 1.0))
+        return (v[0] * inv, v[1] * inv, v[2] * inv), ok
+
+    def corner_factor(self, a, b, c, d, ok):
+        """(re, im) of the quadrilateral's two Van Oosterom-Strackee triangles, multiplied; (1, 0) if
+        the pair is masked or degenerate, so that it is neutral in a running product."""
+        f = self.fma
+        one_ac = self.dot(a, c, 1.0)
+        n1, d1 = self.triple(a, b, c), self.dot(b, c, self.dot(a, b, one_ac))
+        n2, d2 = self.triple(a, c, d), self.dot(c, d, self.dot(a, d, one_ac))
+        re = f(d1, d2, -(n1 * n2))
+        im = f(d1, n2, d2 * n1)
+        eps = jnp.finfo(re.dtype).eps
+        through = (re < 0.0) & (jnp.abs(im) <= 64.0 * eps * jnp.abs(re))
+        valid = ok & ~through & (f(re, re, im * im) > _g._tiny(re.dtype))
+        return jnp.where(valid, re, 1.0), jnp.where(valid, im, 0.0)
+
+    def distance_sq_row(self, p1, d1, a, a6, inv_a, a_ok, p3, p4):
+        """Squared segment distance with the first segment's terms (d1, |d1|^2, 1e-6 |d1|^2,
+        1/|d1|^2) hoisted out of the inner loop; same clamping as :func:`gauss._segment_distance_sq`."""
+        f = self.fma
+        tiny = _g._tiny(a.dtype)
+        d2, r = _g._sub(p4, p3), _g._sub(p1, p3)
+        e = self.dot(d2, d2)
+        e_ok = e > tiny
+        inv_e = jnp.where(e_ok, 1.0 / jnp.where(e_ok, e, 1.0), 0.0)
+        b, c, g = self.dot(d1, d2), self.dot(d1, r), self.dot(d2, r)
+        denom = f(a, e, -(b * b))
+        par = denom <= f(a6, e, tiny)
+        s = jnp.where(par, 0.0, jnp.clip(f(b, g, -(c * e)) / jnp.where(par, 1.0, denom), 0.0, 1.0))
+        s = jnp.where(a_ok, s, 0.0)
+        t = f(b, s, g) * inv_e
+        s = jnp.where(
+            t < 0.0,
+            jnp.clip(-c * inv_a, 0.0, 1.0),
+            jnp.where(t > 1.0, jnp.clip((b - c) * inv_a, 0.0, 1.0), s),
+        )
+        t = jnp.clip(t, 0.0, 1.0)
+        gap = tuple(f(-t, d2[i], f(s, d1[i], r[i])) for i in range(3))
+        return self.dot(gap, gap)
 
 
 def _loop(lo: int, hi: int, body, carry, unroll: bool):
@@ -84,7 +130,9 @@ def _loop(lo: int, hi: int, body, carry, unroll: bool):
     return carry
 
 
-def _walk(a_ref, b_ref, ma_ref, mb_ref, *, n_seg: int, self_pairs: bool, unroll: bool = False, only=None):
+def _walk(
+    a_ref, b_ref, ma_ref, mb_ref, *, n_seg: int, self_pairs: bool, ops: _Ops, unroll: bool = False, only=None
+):
     """Summed Omega and min squared distance over one arm pair's (or one arm's) segment grid.
 
     a_ref, b_ref: [3 * (S + 1), E] vertex rows (row 3 v + axis); ma_ref, mb_ref: [S, E] masks as
@@ -110,34 +158,35 @@ def _walk(a_ref, b_ref, ma_ref, mb_ref, *, n_seg: int, self_pairs: bool, unroll:
         omega_acc, dist_acc = acc
         p1, p2 = vertex(a_ref, k), vertex(a_ref, k + 1)
         d1 = _g._sub(p2, p1)
-        a = _g._dot(d1, d1)
+        a = ops.dot(d1, d1)
         a_ok = a > tiny
+        a6 = 1e-6 * a
         inv_a = jnp.where(a_ok, 1.0 / jnp.where(a_ok, a, 1.0), 0.0)
         mk = ma_ref[k, :] > 0.5
         l0 = k + 2 if self_pairs else 0
         p3 = vertex(b_ref, l0)
-        ua, oka = _unit_fast(_g._sub(p3, p1))
-        ud, okd = _unit_fast(_g._sub(p3, p2))
+        ua, oka = ops.unit(_g._sub(p3, p1))
+        ud, okd = ops.unit(_g._sub(p3, p2))
         one, zero = jnp.ones_like(a), jnp.zeros_like(a)
 
         def l_body(l, carry):
             pre, pim, wraps, dist_acc, p3, ua, oka, ud, okd = carry
             p4 = vertex(b_ref, l + 1)
-            ub, okb = _unit_fast(_g._sub(p4, p1))
-            uc, okc = _unit_fast(_g._sub(p4, p2))
+            ub, okb = ops.unit(_g._sub(p4, p1))
+            uc, okc = ops.unit(_g._sub(p4, p2))
             pair_ok = mk & (mb_ref[l, :] > 0.5)
             if only == "clearance":
                 zre, zim = one, zero
             else:
-                zre, zim = _corner_factor(ua, ub, uc, ud, pair_ok & oka & okb & okc & okd)
-            nre, nim = pre * zre - pim * zim, pre * zim + pim * zre
+                zre, zim = ops.corner_factor(ua, ub, uc, ud, pair_ok & oka & okb & okc & okd)
+            nre, nim = ops.fma(pre, zre, -(pim * zim)), ops.fma(pre, zim, pim * zre)
             wraps = wraps + jnp.where((zim > 0) & (pim >= 0) & (nim < 0), 1.0, 0.0)
             wraps = wraps - jnp.where((zim < 0) & (pim < 0) & (nim >= 0), 1.0, 0.0)
-            scale = jax.lax.rsqrt(jnp.maximum(nre * nre + nim * nim, tiny))  # keep |product| = 1
+            scale = jax.lax.rsqrt(jnp.maximum(ops.fma(nre, nre, nim * nim), tiny))  # keep |product| = 1
             if only == "linking":
                 dist = inf
             else:
-                dist = jnp.where(pair_ok, _distance_sq_row(p1, d1, a, inv_a, a_ok, p3, p4), inf)
+                dist = jnp.where(pair_ok, ops.distance_sq_row(p1, d1, a, a6, inv_a, a_ok, p3, p4), inf)
             return nre * scale, nim * scale, wraps, jnp.minimum(dist_acc, dist), p4, ub, okb, uc, okc
 
         carry = (one, zero, zero, dist_acc, p3, ua, oka, ud, okd)
@@ -150,13 +199,16 @@ def _walk(a_ref, b_ref, ma_ref, mb_ref, *, n_seg: int, self_pairs: bool, unroll:
     return _loop(0, max(n_k, 0), k_body, (zeros, zeros + inf), unroll)
 
 
-def _grid_kernel(a_ref, b_ref, ma_ref, mb_ref, omega_ref, dist_ref, *, n_seg: int, unroll: bool, only):
+def _grid_kernel(
+    a_ref, b_ref, ma_ref, mb_ref, omega_ref, dist_ref, *, n_seg: int, unroll: bool, only, fma: bool
+):
     """Program (i, j, q): arms i and j of environment block q. i < j walks the arm pair, i == j the
     arm's own non-adjacent pairs (writhe, self-clearance); i > j returns at once, unwritten."""
     i, j = pl.program_id(0), pl.program_id(1)
 
     def write(self_pairs):
-        opts = dict(n_seg=n_seg, self_pairs=self_pairs, unroll=unroll, only=only)
+        ops = _Ops(_fma_ptx if fma else _fma_plain)
+        opts = dict(n_seg=n_seg, self_pairs=self_pairs, ops=ops, unroll=unroll, only=only)
         omega, dist = _walk(a_ref, b_ref, ma_ref, mb_ref, **opts)
         omega_ref[0, :] = omega
         dist_ref[0, :] = dist
@@ -171,28 +223,29 @@ def _triton_params(num_warps: int):
     return pl_triton.CompilerParams(num_warps=num_warps, num_stages=1)
 
 
-def _rows(c: jax.Array) -> jax.Array:
-    """[E, M, V, 3] -> [M, 3 V, E]: vertex rows per arm, environments minor."""
-    e, m, v, _ = c.shape
-    return jnp.transpose(c.reshape(e, m, v * 3), (1, 2, 0))
-
-
-def _run_grid(c, m, *, interpret: bool, block: int, num_warps: int | None, unroll: bool, only=None):
-    """c: [E, N, V, 3]; m: [E, N, S] -> (omega, min dist^2), each [E, N, N]; valid for i <= j."""
+def _prepare(c: jax.Array, m: jax.Array, block: int) -> tuple[jax.Array, jax.Array]:
+    """c: [E, N, V, 3], m: [E, N, S] -> vertex rows [N, 3 V, E'] and masks [N, S, E'] as floats:
+    environments minor (the vector lanes), padded to whole blocks E'."""
     e, n, v, _ = c.shape
-    n_seg = v - 1
     e_pad = -(-e // block) * block
     pad = lambda x: jnp.pad(x, [(0, e_pad - e)] + [(0, 0)] * (x.ndim - 1))
-    rows = _rows(pad(c))
-    mask_rows = jnp.transpose(pad(m).astype(c.dtype), (1, 2, 0))
+    rows = jnp.transpose(pad(c).reshape(e_pad, n, v * 3), (1, 2, 0))
+    return rows, jnp.transpose(pad(m).astype(c.dtype), (1, 2, 0))
+
+
+def _launch(rows, mask_rows, *, interpret: bool, block: int, num_warps: int | None, unroll: bool, only, fma):
+    """The kernel over grid (arm i, arm j, env block) -> (Omega, min dist^2), each [N, N, E'];
+    entries i > j are unwritten."""
+    n, three_v, e_pad = rows.shape
+    v, n_seg = three_v // 3, three_v // 3 - 1
     arm_i = pl.BlockSpec((None, 3 * v, block), lambda i, j, q: (i, 0, q))
     arm_j = pl.BlockSpec((None, 3 * v, block), lambda i, j, q: (j, 0, q))
     mask_i = pl.BlockSpec((None, n_seg, block), lambda i, j, q: (i, 0, q))
     mask_j = pl.BlockSpec((None, n_seg, block), lambda i, j, q: (j, 0, q))
     out_spec = pl.BlockSpec((None, None, 1, block), lambda i, j, q: (i, j, 0, q))
-    out_shape = jax.ShapeDtypeStruct((n, n, 1, e_pad), c.dtype)
+    out_shape = jax.ShapeDtypeStruct((n, n, 1, e_pad), rows.dtype)
     omega, dist = pl.pallas_call(
-        functools.partial(_grid_kernel, n_seg=n_seg, unroll=unroll, only=only),
+        functools.partial(_grid_kernel, n_seg=n_seg, unroll=unroll, only=only, fma=fma),
         grid=(n, n, e_pad // block),
         in_specs=[arm_i, arm_j, mask_i, mask_j],
         out_specs=[out_spec, out_spec],
@@ -201,8 +254,26 @@ def _run_grid(c, m, *, interpret: bool, block: int, num_warps: int | None, unrol
         name="topology_grid",  # the kernel's name in profilers (ncu -k regex:topology_grid)
         compiler_params=None if (interpret or num_warps is None) else _triton_params(num_warps),
     )(rows, rows, mask_rows, mask_rows)
-    back = lambda x: jnp.transpose(x[:, :, 0, :e], (2, 0, 1))
-    return back(omega), back(dist)
+    return omega[:, :, 0], dist[:, :, 0]
+
+
+def _assemble(omega, dist, e: int) -> _g.TopologyFeatures:
+    """[N, N, E'] kernel outputs -> features [E, ...]: symmetric linking and clearance from the
+    upper triangle, writhe and self-clearance from the diagonal. Elementwise work stays in the
+    kernel's layout (environments minor, so every op is coalesced); one transpose per output last."""
+    n = omega.shape[0]
+    upper = jnp.asarray(np.triu(np.ones((n, n), bool), 1))[:, :, None]
+    eye = jnp.asarray(np.eye(n, dtype=bool))[:, :, None]
+    diag = np.arange(n)
+    lk = jnp.where(upper, omega * _g._INV_4PI, 0.0)
+    clear = _g._safe_sqrt(jnp.where(upper | eye, dist, 0.0))
+    clear = jnp.where(eye, clear, clear + jnp.swapaxes(clear, 0, 1))
+    env_major = lambda x: jnp.moveaxis(x[..., :e], -1, 0)
+    return _g.TopologyFeatures(
+        linking=env_major(lk + jnp.swapaxes(lk, 0, 1)),
+        writhe=env_major(2.0 * _g._INV_4PI * omega[diag, diag]),
+        clearance=env_major(clear),
+    )
 
 
 def topology_features_kernel(
@@ -214,11 +285,14 @@ def topology_features_kernel(
     num_warps: int | None = None,
     unroll: bool = False,
     only: str | None = None,
+    fma: bool | None = None,
 ) -> _g.TopologyFeatures:
     """Same result as :func:`topology_features` through the Pallas kernel (GPU, or ``interpret``).
 
     ``unroll``: walk the segment grid as straight-line code (Python-unrolled loops) instead of
-    loops. ``only``: one part alone, for benchmarks (see :func:`_walk`). Accepts any leading batch
+    loops. ``only``: one part alone, for benchmarks (see :func:`_walk`). ``fma``: fused multiply-adds
+    through inline PTX (default: on when compiled for a GPU in float32; the interpreter cannot run
+    PTX, so there the same formulas run unfused). Accepts any leading batch
     shape; the batch is flattened onto the kernel's vector lanes. The only work outside the kernel is
     one transpose to the batch-minor layout and the symmetric assembly of its [N, N] outputs. Forward
     only: its gradient is the XLA pass's (see features).
@@ -226,24 +300,12 @@ def topology_features_kernel(
     c = _g._as_float(centerlines)
     batch, (n, v, _) = c.shape[:-3], c.shape[-3:]
     m = _g._segment_mask(c, mask)
-    omega, dist = _run_grid(
-        c.reshape((-1, n, v, 3)),
-        m.reshape((-1, n, v - 1)),
-        interpret=interpret,
-        block=block,
-        num_warps=num_warps,
-        unroll=unroll,
-        only=only,
-    )
-    upper = jnp.asarray(np.triu(np.ones((n, n), bool), 1))
-    diag = np.arange(n)
-    lk = jnp.where(upper, omega * _g._INV_4PI, 0.0)
-    clear = jnp.where(upper, _g._safe_sqrt(dist), 0.0)
-    out = _g.TopologyFeatures(
-        linking=lk + jnp.swapaxes(lk, -1, -2),
-        writhe=2.0 * omega[:, diag, diag] * _g._INV_4PI,
-        clearance=(clear + jnp.swapaxes(clear, -1, -2))
-        .at[:, diag, diag]
-        .set(_g._safe_sqrt(dist[:, diag, diag])),
-    )
+    if fma is None:
+        fma = not interpret and c.dtype == jnp.float32
+    if fma and (interpret or c.dtype != jnp.float32):
+        raise ValueError("fma=True needs a compiled float32 kernel (no interpreter, no float64)")
+    flat_c, flat_m = c.reshape((-1, n, v, 3)), m.reshape((-1, n, v - 1))
+    rows, mask_rows = _prepare(flat_c, flat_m, block)
+    opts = dict(interpret=interpret, block=block, num_warps=num_warps, unroll=unroll, only=only, fma=fma)
+    out = _assemble(*_launch(rows, mask_rows, **opts), flat_c.shape[0])
     return jax.tree.map(lambda x: x.reshape(batch + x.shape[1:]), out)

@@ -2,7 +2,7 @@
 # The GPU measurements of benchmarks/RESULTS.md in one batched command, each stage under its own time
 # limit, writing what it measured to $OUT (default ./gpu_out) as soon as it is done:
 #
-#     STAGES="info ncu env envstep parts physweep sweep trainbench runs" bash benchmarks/offline/gpu_suite.sh
+#     STAGES="info topo ncu env envstep parts physweep sweep trainbench runs" bash benchmarks/offline/gpu_suite.sh
 #
 # Needs the site tarball of pack_site.sh at $SITE_TAR (default .whl/site.tar.xz) unless the packages
 # are installed. Stage settings are environment variables (defaults in the case arms below), e.g.
@@ -35,13 +35,15 @@ envstep) stage envstep "${T_STEP:-260}" python3 $B/env_step.py --scenarios ${STE
        --batches ${STEP_B:-16384} --variants ${STEP_V:-physics full topology} --json "$OUT/env_step.json" ;;
 parts) stage parts "${T_PARTS:-240}" bash -c "cd $B && python3 env_step_parts.py --scenario ${PARTS_S:-complex} \
        --batch ${PARTS_B:-16384} --steps 10 --warm 10 --repeats 2 --json $OUT/parts.json" ;;
+topo) stage topo "${T_TOPO:-150}" python3 $B/topology.py --arms ${TOPO_N:-4 6 10} --segments 12 --batches 16384 \
+       --kernel --kernel-variants ${TOPO_V:-k_nofma} --kernel-parts --reps 30 --json "$OUT/topology.json" ;;
 ncu) stage ncu "${T_NCU:-180}" bash -c "ncu --clock-control none -k regex:topology_grid --launch-skip 2 \
        --launch-count 1 --set full -f -o $OUT/ncu_topology python3 $B/topology.py --arms 10 --segments 12 \
        --batches 16384 --kernel --reps 3 && ncu -i $OUT/ncu_topology.ncu-rep --page details \
        > $OUT/ncu_topology_details.txt && ncu -i $OUT/ncu_topology.ncu-rep --page source --csv \
        --print-source sass > $OUT/ncu_topology_sass.csv; tail -c 30000 $OUT/ncu_topology_details.txt" ;;
 physweep) stage physweep "${T_PHYS:-300}" python3 $B/env.py --scenarios ${PHYS_S:-simple} --batches ${ENV_B:-16384} \
-       --contacts on --engines ${PHYS_E:-mjx c-rollout} --repeats 3 --compile-workers "${PHYS_W:-4}" \
+       --contacts on --engines ${PHYS_E:-mjx c-rollout} --repeats 3 --steps "${PHYS_STEPS:-100}" --compile-workers "${PHYS_W:-4}" \
        --c-threads "$(nproc)" --sweep ${PHYS_SETS:-default} --json "$OUT/physweep.json" ;;
 sweep) for kv in ${SWEEP_SETS:-jacobian=dense eulerdamp=false iterations=1}; do  # one physics option at a time
         stage "sweep_$kv" "${T_SWEEP:-60}" python3 $B/env.py --engines mjx --scenarios ${SWEEP_S:-simple} \

@@ -459,9 +459,12 @@ def test_unrolled_kernel_equals_the_looped_kernel_in_the_interpreter():
     clear = topology_features_kernel(arms, mask, interpret=True, block=8, only="clearance")
     for name, part in (("linking", link), ("writhe", link), ("clearance", clear)):
         np.testing.assert_allclose(getattr(part, name), getattr(ref, name), atol=1e-6, err_msg=name)
-    # Fused multiply-adds are inline PTX: the interpreter must refuse them rather than run without.
+    # Fused multiply-adds are inline PTX: the interpreter must refuse them rather than run without,
+    # and the GPU program must at least trace here (inline PTX takes only same-shape array operands).
     with pytest.raises(ValueError, match="fma"):
         topology_features_kernel(arms, mask, interpret=True, block=8, fma=True)
+    jaxpr = jax.make_jaxpr(lambda c: topology_features_kernel(c, mask, block=8, fma=True))(arms)
+    assert "elementwise_inline_asm" in str(jaxpr)
 
 
 def _pallas_grids(jaxpr) -> list[tuple]:

@@ -30,6 +30,14 @@ from tamarl_jax.topology import gauss as _g
 BLOCK_ENVS = 128  # environments per program (vector lanes); a power of two, as Triton needs
 
 
+def _fma_args(a, b, c):
+    """The three operands as arrays of one shape and dtype (inline PTX takes no Python scalars and no
+    broadcasting); both fma implementations go through here, so the interpreter tests check it."""
+    shape = jnp.broadcast_shapes(*(jnp.shape(x) for x in (a, b, c)))
+    dtype = next(x.dtype for x in (a, b, c) if hasattr(x, "dtype"))
+    return tuple(jnp.broadcast_to(jnp.asarray(x, dtype), shape) for x in (a, b, c))
+
+
 def _fma_ptx(a, b, c):
     """a * b + c as one fused multiply-add (PTX ``fma.rn.f32``): one rounding, one instruction.
 
@@ -40,6 +48,7 @@ def _fma_ptx(a, b, c):
     """
     from jax.experimental.pallas import triton as pl_triton
 
+    a, b, c = _fma_args(a, b, c)
     (out,) = pl_triton.elementwise_inline_asm(
         "fma.rn.f32 $0, $1, $2, $3;",
         args=[a, b, c],
@@ -52,6 +61,7 @@ def _fma_ptx(a, b, c):
 
 def _fma_plain(a, b, c):
     """a * b + c in two roundings (Pallas' interpreter on CPU, float64, and the reference)."""
+    a, b, c = _fma_args(a, b, c)
     return a * b + c
 
 

@@ -66,6 +66,10 @@ KERNEL_VARIANTS = {
     "k_v3": {},
     "k_nofma": dict(fma=False),  # every a * b + c as FMUL + FADD (kernel v3 before fused multiply-adds)
     "k_w2": dict(num_warps=2),
+    "k_inner": dict(unroll="inner"),  # arm j's walk as straight-line code
+    "k_b256_w4": dict(block=256, num_warps=4),  # two environments per thread (more independent work)
+    "k_b512_w4": dict(block=512, num_warps=4),  # four per thread
+    "k_inner_b256_w4": dict(unroll="inner", block=256, num_warps=4),
     "k_w8_b256": dict(num_warps=8, block=256),
     "k_link_only": dict(only="linking"),  # breakdown: not the full result
     "k_clear_only": dict(only="clearance"),

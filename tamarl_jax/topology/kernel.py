@@ -141,7 +141,16 @@ def _loop(lo: int, hi: int, body, carry, unroll: bool):
 
 
 def _walk(
-    a_ref, b_ref, ma_ref, mb_ref, *, n_seg: int, self_pairs: bool, ops: _Ops, unroll: bool = False, only=None
+    a_ref,
+    b_ref,
+    ma_ref,
+    mb_ref,
+    *,
+    n_seg: int,
+    self_pairs: bool,
+    ops: _Ops,
+    unroll: bool | str = False,
+    only=None,
 ):
     """Summed Omega and min squared distance over one arm pair's (or one arm's) segment grid.
 
@@ -200,13 +209,14 @@ def _walk(
             return nre * scale, nim * scale, wraps, jnp.minimum(dist_acc, dist), p4, ub, okb, uc, okc
 
         carry = (one, zero, zero, dist_acc, p3, ua, oka, ud, okd)
-        pre, pim, wraps, dist_acc, *_ = _loop(l0, n_seg, l_body, carry, unroll)
+        inner = unroll is True or (unroll == "inner" and not self_pairs)  # self pairs: l0 = k + 2 is traced
+        pre, pim, wraps, dist_acc, *_ = _loop(l0, n_seg, l_body, carry, inner)
         row_omega = -2.0 * (jnp.arctan2(pim, pre) + two_pi * wraps)
         return omega_acc + row_omega, dist_acc
 
     n_k = n_seg - 2 if self_pairs else n_seg
     zeros = jnp.zeros(a_ref.shape[-1:], dtype)
-    return _loop(0, max(n_k, 0), k_body, (zeros, zeros + inf), unroll)
+    return _loop(0, max(n_k, 0), k_body, (zeros, zeros + inf), unroll is True)
 
 
 def _grid_kernel(
@@ -293,18 +303,20 @@ def topology_features_kernel(
     interpret: bool = False,
     block: int = BLOCK_ENVS,
     num_warps: int | None = None,
-    unroll: bool = False,
+    unroll: bool | str = False,
     only: str | None = None,
     fma: bool | None = None,
 ) -> _g.TopologyFeatures:
     """Same result as :func:`topology_features` through the Pallas kernel (GPU, or ``interpret``).
 
     ``unroll``: walk the segment grid as straight-line code (Python-unrolled loops) instead of
-    loops. ``only``: one part alone, for benchmarks (see :func:`_walk`). ``fma``: fused multiply-adds
-    through inline PTX (default: on when compiled for a GPU in float32; the interpreter cannot run
-    PTX, so there the same formulas run unfused). Accepts any leading batch
-    shape; the batch is flattened onto the kernel's vector lanes. The only work outside the kernel is
-    one transpose to the batch-minor layout and the symmetric assembly of its [N, N] outputs. Forward
+    loops; ``"inner"`` unrolls only the walk along arm j of an arm pair (static addresses, no
+    register rotation of the loop carry; a full unroll took minutes to compile). ``only``: one part
+    alone, for benchmarks (see :func:`_walk`). ``fma``: fused multiply-adds through inline PTX
+    (default: on when compiled for a GPU in float32; the interpreter cannot run PTX, so there the
+    same formulas run unfused). Accepts any leading batch shape; the batch is flattened onto the
+    kernel's vector lanes. The only work outside the kernel is one transpose to the batch-minor
+    layout and the symmetric assembly of its [N, N] outputs. Forward
     only: its gradient is the XLA pass's (see features).
     """
     c = _g._as_float(centerlines)

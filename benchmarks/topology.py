@@ -70,6 +70,9 @@ KERNEL_VARIANTS = {
     "k_b256_w4": dict(block=256, num_warps=4),  # two environments per thread (more independent work)
     "k_b512_w4": dict(block=512, num_warps=4),  # four per thread
     "k_inner_b256_w4": dict(unroll="inner", block=256, num_warps=4),
+    "k_u2": dict(unroll=2),  # two-step body for arm j's walk (no carry copies)
+    "k_rcp": dict(approx_div=True),  # the clearance's divisions by approximate reciprocals
+    "k_rcp_u2": dict(approx_div=True, unroll=2),
     "k_w8_b256": dict(num_warps=8, block=256),
     "k_link_only": dict(only="linking"),  # breakdown: not the full result
     "k_clear_only": dict(only="clearance"),

@@ -438,6 +438,16 @@ def test_pallas_kernel_matches_xla_pass_through_the_interpreter():
     assert float(jnp.max(jnp.abs(ref.linking))) > 3.0
     for name in ("linking", "writhe", "clearance"):
         np.testing.assert_allclose(getattr(out, name), getattr(ref, name), atol=5e-6, err_msg=name)
+    # Degenerate corners the kernel must neutralise by selection (no NaN may get through): a vertex
+    # shared by two arms, and an unmasked zero-length segment.
+    degenerate = arms[:1].copy()
+    degenerate[0, 1, 3] = degenerate[0, 0, 2]
+    degenerate[0, 3, 4] = degenerate[0, 3, 3]
+    ref = features(jnp.asarray(degenerate, jnp.float32))
+    out = topology_features(jnp.asarray(degenerate, jnp.float32), impl="interpret")
+    for name in ("linking", "writhe", "clearance"):
+        assert np.isfinite(getattr(out, name)).all(), name
+        np.testing.assert_allclose(getattr(out, name), getattr(ref, name), atol=2e-6, err_msg=name)
     with pytest.raises(ValueError, match="impl"):
         topology_features(jnp.asarray(arms), impl="cuda")
 
@@ -451,7 +461,7 @@ def test_unrolled_kernel_equals_the_looped_kernel_in_the_interpreter():
     arms = jnp.asarray(np.stack([np.stack([smooth_walk(rng, 6, step=0.4) for _ in range(3)])]), jnp.float32)
     mask = jnp.ones((1, 3, 5), bool).at[:, 1, 3:].set(False)
     ref = topology_features_kernel(arms, mask, interpret=True, block=8)
-    for unroll in (True, "inner"):
+    for unroll in (True, "inner", 2):
         out = topology_features_kernel(arms, mask, interpret=True, block=8, unroll=unroll)
         for name in ("linking", "writhe", "clearance"):
             np.testing.assert_allclose(getattr(out, name), getattr(ref, name), atol=1e-6, err_msg=name)
@@ -464,8 +474,11 @@ def test_unrolled_kernel_equals_the_looped_kernel_in_the_interpreter():
     # and the GPU program must at least trace here (inline PTX takes only same-shape array operands).
     with pytest.raises(ValueError, match="fma"):
         topology_features_kernel(arms, mask, interpret=True, block=8, fma=True)
-    jaxpr = jax.make_jaxpr(lambda c: topology_features_kernel(c, mask, block=8, fma=True))(arms)
-    assert "elementwise_inline_asm" in str(jaxpr)
+    with pytest.raises(ValueError, match="approx_div"):
+        topology_features_kernel(arms, mask, interpret=True, block=8, approx_div=True)
+    for opts in (dict(fma=True), dict(fma=True, approx_div=True, unroll=2)):
+        jaxpr = jax.make_jaxpr(lambda c, o=opts: topology_features_kernel(c, mask, block=8, **o))(arms)
+        assert "elementwise_inline_asm" in str(jaxpr), opts
 
 
 def _pallas_grids(jaxpr) -> list[tuple]:

@@ -65,11 +65,36 @@ def _fma_plain(a, b, c):
     return a * b + c
 
 
-class _Ops:
-    """Vector arithmetic of the kernel on (x, y, z) tuples, every product-sum through ``fma``."""
+def _rcp_ptx(x):
+    """1 / x by the hardware's approximate reciprocal (PTX ``rcp.approx.ftz.f32``, one MUFU
+    instruction, relative error under 2^-22) instead of IEEE division (about 8 instructions)."""
+    from jax.experimental.pallas import triton as pl_triton
 
-    def __init__(self, fma):
-        self.fma = fma
+    (out,) = pl_triton.elementwise_inline_asm(
+        "rcp.approx.ftz.f32 $0, $1;",
+        args=[x],
+        constraints="=f,f",
+        pack=1,
+        result_shape_dtypes=[jax.ShapeDtypeStruct(x.shape, x.dtype)],
+    )
+    return out
+
+
+def _div_ptx(num, den):
+    """num / den as num times the approximate reciprocal."""
+    return num * _rcp_ptx(den)
+
+
+def _div_plain(num, den):
+    return num / den
+
+
+class _Ops:
+    """Vector arithmetic of the kernel on (x, y, z) tuples, every product-sum through ``fma`` and
+    every division of the distance through ``div``."""
+
+    def __init__(self, fma, div=_div_plain):
+        self.fma, self.div = fma, div
 
     def dot(self, p, q, add=None):
         """p . q (+ add), two FMA and one multiply (or three FMA with ``add``)."""
@@ -85,11 +110,12 @@ class _Ops:
         return self.dot(a, self.cross(b, c))
 
     def unit(self, v):
-        """Unit vector without per-component selects: a zero vector stays (near) zero, flagged."""
+        """Unit vector and a 'nonzero' flag. A zero vector gives NaN components, flagged: the only
+        consumer, :meth:`corner_factor`, selects (1, 0) for flagged pairs, so no NaN gets past it
+        (one select less per corner than guarding the rsqrt)."""
         sq = self.dot(v, v)
-        ok = sq > _g._tiny(sq.dtype)
-        inv = jax.lax.rsqrt(jnp.where(ok, sq, 1.0))
-        return (v[0] * inv, v[1] * inv, v[2] * inv), ok
+        inv = jax.lax.rsqrt(sq)
+        return (v[0] * inv, v[1] * inv, v[2] * inv), sq > _g._tiny(sq.dtype)
 
     def corner_factor(self, a, b, c, d, ok):
         """(re, im) of the quadrilateral's two Van Oosterom-Strackee triangles, multiplied; (1, 0) if
@@ -105,19 +131,19 @@ class _Ops:
         valid = ok & ~through & (f(re, re, im * im) > _g._tiny(re.dtype))
         return jnp.where(valid, re, 1.0), jnp.where(valid, im, 0.0)
 
-    def distance_sq_row(self, p1, d1, a, a6, inv_a, a_ok, p3, p4):
-        """Squared segment distance with the first segment's terms (d1, |d1|^2, 1e-6 |d1|^2,
-        1/|d1|^2) hoisted out of the inner loop; same clamping as :func:`gauss._segment_distance_sq`."""
+    def distance_sq_row(self, d1, a, a6, inv_a, a_ok, r, d2):
+        """Squared distance between segments p1 + s d1 and q + t d2 (s, t in [0, 1]), r = p1 - q,
+        with the first segment's terms (d1, |d1|^2, 1e-6 |d1|^2, 1/|d1|^2) hoisted out of the inner
+        loop; same clamping as :func:`gauss._segment_distance_sq`."""
         f = self.fma
         tiny = _g._tiny(a.dtype)
-        d2, r = _g._sub(p4, p3), _g._sub(p1, p3)
         e = self.dot(d2, d2)
         e_ok = e > tiny
-        inv_e = jnp.where(e_ok, 1.0 / jnp.where(e_ok, e, 1.0), 0.0)
+        inv_e = jnp.where(e_ok, self.div(1.0, e), 0.0)  # 1 / 0 = inf is selected away, never multiplied
         b, c, g = self.dot(d1, d2), self.dot(d1, r), self.dot(d2, r)
         denom = f(a, e, -(b * b))
         par = denom <= f(a6, e, tiny)
-        s = jnp.where(par, 0.0, jnp.clip(f(b, g, -(c * e)) / jnp.where(par, 1.0, denom), 0.0, 1.0))
+        s = jnp.where(par, 0.0, jnp.clip(self.div(f(b, g, -(c * e)), jnp.where(par, 1.0, denom)), 0.0, 1.0))
         s = jnp.where(a_ok, s, 0.0)
         t = f(b, s, g) * inv_e
         s = jnp.where(
@@ -130,14 +156,21 @@ class _Ops:
         return self.dot(gap, gap)
 
 
-def _loop(lo: int, hi: int, body, carry, unroll: bool):
-    """``fori_loop`` over static bounds, or the same loop unrolled in Python (straight-line code
-    that Triton can schedule across iterations)."""
-    if not unroll:
-        return jax.lax.fori_loop(lo, hi, body, carry)
-    for i in range(lo, hi):
-        carry = body(i, carry)
-    return carry
+def _loop(lo, hi, body, carry, unroll: bool | int):
+    """``fori_loop``, or the same loop unrolled in Python (straight-line code that Triton can
+    schedule across iterations; static bounds), or (``unroll=2``, static bounds) a loop whose body
+    takes two steps: the second step's results land in the carry's registers, where a one-step
+    body must copy the next carry (ncu: 12 MOV per segment pair in kernel v4)."""
+    if unroll is True:
+        for i in range(lo, hi):
+            carry = body(i, carry)
+        return carry
+    if unroll == 2:
+        carry = jax.lax.fori_loop(
+            0, (hi - lo) // 2, lambda i, c: body(lo + 2 * i + 1, body(lo + 2 * i, c)), carry
+        )
+        return body(hi - 1, carry) if (hi - lo) % 2 else carry
+    return jax.lax.fori_loop(lo, hi, body, carry)
 
 
 def _walk(
@@ -149,7 +182,7 @@ def _walk(
     n_seg: int,
     self_pairs: bool,
     ops: _Ops,
-    unroll: bool | str = False,
+    unroll: bool | str | int = False,
     only=None,
 ):
     """Summed Omega and min squared distance over one arm pair's (or one arm's) segment grid.
@@ -191,7 +224,8 @@ def _walk(
         def l_body(l, carry):
             pre, pim, wraps, dist_acc, p3, ua, oka, ud, okd = carry
             p4 = vertex(b_ref, l + 1)
-            ub, okb = ops.unit(_g._sub(p4, p1))
+            vb = _g._sub(p4, p1)
+            ub, okb = ops.unit(vb)
             uc, okc = ops.unit(_g._sub(p4, p2))
             pair_ok = mk & (mb_ref[l, :] > 0.5)
             if only == "clearance":
@@ -205,11 +239,18 @@ def _walk(
             if only == "linking":
                 dist = inf
             else:
-                dist = jnp.where(pair_ok, ops.distance_sq_row(p1, d1, a, a6, inv_a, a_ok, p3, p4), inf)
+                # segment l taken from p4 to p3, so that r = p1 - p4 = -vb is already at hand
+                neg_vb = (-vb[0], -vb[1], -vb[2])
+                dist = jnp.where(
+                    pair_ok, ops.distance_sq_row(d1, a, a6, inv_a, a_ok, neg_vb, _g._sub(p3, p4)), inf
+                )
             return nre * scale, nim * scale, wraps, jnp.minimum(dist_acc, dist), p4, ub, okb, uc, okc
 
         carry = (one, zero, zero, dist_acc, p3, ua, oka, ud, okd)
-        inner = unroll is True or (unroll == "inner" and not self_pairs)  # self pairs: l0 = k + 2 is traced
+        if unroll is True or (unroll == "inner" and not self_pairs):
+            inner = True
+        else:  # self pairs start at l0 = k + 2, traced in the outer loop: no static bounds there
+            inner = 2 if (unroll == 2 and not self_pairs) else False
         pre, pim, wraps, dist_acc, *_ = _loop(l0, n_seg, l_body, carry, inner)
         row_omega = -2.0 * (jnp.arctan2(pim, pre) + two_pi * wraps)
         return omega_acc + row_omega, dist_acc
@@ -220,14 +261,25 @@ def _walk(
 
 
 def _grid_kernel(
-    a_ref, b_ref, ma_ref, mb_ref, omega_ref, dist_ref, *, n_seg: int, unroll: bool, only, fma: bool
+    a_ref,
+    b_ref,
+    ma_ref,
+    mb_ref,
+    omega_ref,
+    dist_ref,
+    *,
+    n_seg: int,
+    unroll,
+    only,
+    fma: bool,
+    approx_div: bool,
 ):
     """Program (i, j, q): arms i and j of environment block q. i < j walks the arm pair, i == j the
     arm's own non-adjacent pairs (writhe, self-clearance); i > j returns at once, unwritten."""
     i, j = pl.program_id(0), pl.program_id(1)
 
     def write(self_pairs):
-        ops = _Ops(_fma_ptx if fma else _fma_plain)
+        ops = _Ops(_fma_ptx if fma else _fma_plain, _div_ptx if approx_div else _div_plain)
         opts = dict(n_seg=n_seg, self_pairs=self_pairs, ops=ops, unroll=unroll, only=only)
         omega, dist = _walk(a_ref, b_ref, ma_ref, mb_ref, **opts)
         omega_ref[0, :] = omega
@@ -253,7 +305,18 @@ def _prepare(c: jax.Array, m: jax.Array, block: int) -> tuple[jax.Array, jax.Arr
     return rows, jnp.transpose(pad(m).astype(c.dtype), (1, 2, 0))
 
 
-def _launch(rows, mask_rows, *, interpret: bool, block: int, num_warps: int | None, unroll: bool, only, fma):
+def _launch(
+    rows,
+    mask_rows,
+    *,
+    interpret: bool,
+    block: int,
+    num_warps: int | None,
+    unroll,
+    only,
+    fma,
+    approx_div=False,
+):
     """The kernel over grid (arm i, arm j, env block) -> (Omega, min dist^2), each [N, N, E'];
     entries i > j are unwritten."""
     n, three_v, e_pad = rows.shape
@@ -265,7 +328,9 @@ def _launch(rows, mask_rows, *, interpret: bool, block: int, num_warps: int | No
     out_spec = pl.BlockSpec((None, None, 1, block), lambda i, j, q: (i, j, 0, q))
     out_shape = jax.ShapeDtypeStruct((n, n, 1, e_pad), rows.dtype)
     omega, dist = pl.pallas_call(
-        functools.partial(_grid_kernel, n_seg=n_seg, unroll=unroll, only=only, fma=fma),
+        functools.partial(
+            _grid_kernel, n_seg=n_seg, unroll=unroll, only=only, fma=fma, approx_div=approx_div
+        ),
         grid=(n, n, e_pad // block),
         in_specs=[arm_i, arm_j, mask_i, mask_j],
         out_specs=[out_spec, out_spec],
@@ -303,18 +368,22 @@ def topology_features_kernel(
     interpret: bool = False,
     block: int = BLOCK_ENVS,
     num_warps: int | None = None,
-    unroll: bool | str = False,
+    unroll: bool | str | int = False,
     only: str | None = None,
     fma: bool | None = None,
+    approx_div: bool = False,
 ) -> _g.TopologyFeatures:
     """Same result as :func:`topology_features` through the Pallas kernel (GPU, or ``interpret``).
 
     ``unroll``: walk the segment grid as straight-line code (Python-unrolled loops) instead of
     loops; ``"inner"`` unrolls only the walk along arm j of an arm pair (static addresses, no
-    register rotation of the loop carry; a full unroll took minutes to compile). ``only``: one part
+    register rotation of the loop carry; a full unroll took minutes to compile); ``2`` gives that
+    walk a two-step loop body. ``only``: one part
     alone, for benchmarks (see :func:`_walk`). ``fma``: fused multiply-adds through inline PTX
     (default: on when compiled for a GPU in float32; the interpreter cannot run PTX, so there the
-    same formulas run unfused). Accepts any leading batch shape; the batch is flattened onto the
+    same formulas run unfused). ``approx_div``: the clearance's two divisions per segment pair by
+    the hardware's approximate reciprocal (PTX, compiled float32 only; off by default until
+    measured). Accepts any leading batch shape; the batch is flattened onto the
     kernel's vector lanes. The only work outside the kernel is one transpose to the batch-minor
     layout and the symmetric assembly of its [N, N] outputs. Forward
     only: its gradient is the XLA pass's (see features).
@@ -328,6 +397,9 @@ def topology_features_kernel(
         raise ValueError("fma=True needs a compiled float32 kernel (no interpreter, no float64)")
     flat_c, flat_m = c.reshape((-1, n, v, 3)), m.reshape((-1, n, v - 1))
     rows, mask_rows = _prepare(flat_c, flat_m, block)
-    opts = dict(interpret=interpret, block=block, num_warps=num_warps, unroll=unroll, only=only, fma=fma)
+    if approx_div and (interpret or c.dtype != jnp.float32):
+        raise ValueError("approx_div=True needs a compiled float32 kernel (no interpreter, no float64)")
+    opts = dict(interpret=interpret, block=block, num_warps=num_warps, unroll=unroll, only=only, fma=fma,
+                approx_div=approx_div)  # fmt: skip
     out = _assemble(*_launch(rows, mask_rows, **opts), flat_c.shape[0])
     return jax.tree.map(lambda x: x.reshape(batch + x.shape[1:]), out)

@@ -36,7 +36,7 @@ envstep) stage envstep "${T_STEP:-260}" python3 $B/env_step.py --scenarios ${STE
 parts) stage parts "${T_PARTS:-240}" bash -c "cd $B && python3 env_step_parts.py --scenario ${PARTS_S:-complex} \
        --batch ${PARTS_B:-16384} --steps 10 --warm 10 --repeats 2 --json $OUT/parts.json" ;;
 topo) stage topo "${T_TOPO:-150}" python3 $B/topology.py --arms ${TOPO_N:-4 6 10} --segments 12 --batches 16384 \
-       --kernel --kernel-variants ${TOPO_V:-k_nofma} --kernel-parts --reps 30 --json "$OUT/topology.json" ;;
+       --kernel --kernel-variants ${TOPO_V:-k_nofma k_u2 k_rcp k_rcp_u2} --kernel-parts --reps 30 --json "$OUT/topology.json" ;;
 ncu) stage ncu "${T_NCU:-180}" bash -c "ncu --clock-control none -k regex:topology_grid --launch-skip 2 \
        --launch-count 1 --set full -f -o $OUT/ncu_topology python3 $B/topology.py --arms 10 --segments 12 \
        --batches 16384 --kernel --reps 3 && ncu -i $OUT/ncu_topology.ncu-rep --page details \

@@ -45,7 +45,7 @@ class EnvConfig:
     max_steps: int = 400  # episode length in control steps (time limit -> truncated)
     reach_margin: float = 0.97  # arm i may take target k only if |target - base| <= margin * reach
     coordinator: str = "greedy"  # "greedy" | "topology" | "learned" (see .coordinator)
-    arm_priority: tuple[int, ...] | None = None  # learned-assignment conflict order (None: arm index)
+    arm_priority: tuple[int, ...] | None = None  # learned-assignment conflict order (None: nearest arm)
     # ----------------------------------------------------------------- rewards (per agent, see .rewards)
     reward_progress: float = 10.0  # per metre of decrease of the tip-to-assigned-target distance
     reward_process: float = 1.0  # to the arm that completes a process

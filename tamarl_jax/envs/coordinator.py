@@ -16,7 +16,11 @@ Coordinators return a new :class:`TaskState`; they never unassign and never touc
 - :func:`topology_assign`: the same, restricted by the **angular-order rule** below.
 - :func:`apply_learned_assignment`: a learner's per-arm choice ``choices [N]`` in [-1, T-1] (-1: none);
   choices of busy arms, of non-ready or unreachable tasks are ignored; when several arms choose one
-  task, the first in ``arm_order`` (default: arm index) gets it. :func:`choice_mask` says which
+  task, the nearest (tip distance to its target, given ``dist``) gets it, or the first in a fixed
+  ``arm_order``. Why nearest: with the arm index deciding, on ``simple`` arm 0 took the last process
+  of T8 from arm 3, which had done T8's first two and held its tip at the target, and could not reach
+  it from where it was (scripted IK policy: 3 of 4 tasks in every episode, against 4 of 4 with the
+  greedy coordinator, experiments/README.md). :func:`choice_mask` says which
   choices a learner may make: a free arm with a ready process in reach takes one of them; "none" is
   left only where nothing is available (unless the learner is allowed to decline, an ablation).
 
@@ -206,15 +210,26 @@ def apply_learned_assignment(
     choices: jnp.ndarray,
     reachable: jnp.ndarray | None = None,
     arm_order: jnp.ndarray | None = None,
+    dist: jnp.ndarray | None = None,
 ) -> TaskState:
     """Apply per-arm choices ``[N]`` int in [-1, T-1] (-1: take nothing); see the module doc.
 
     Ignored: choices of busy arms, out-of-range choices, non-ready tasks and (with ``reachable``)
-    unreachable ones. Conflicts go to the arm that comes first in ``arm_order`` (default 0..N-1).
+    unreachable ones. Conflicts go to the arm that comes first in ``arm_order`` if given, else to the
+    arm nearest to the chosen task's target by ``dist [N, T]`` (tip-target distances), else to the
+    lowest arm index; equal distances go to the lower index.
     """
     n, t_count = ts.arm_task.shape[0], ts.task_arm.shape[0]
     choices = jnp.asarray(choices, jnp.int32)
-    order = jnp.arange(n) if arm_order is None else jnp.asarray(arm_order, jnp.int32)
+    if arm_order is not None:
+        order = jnp.asarray(arm_order, jnp.int32)
+    elif dist is not None:
+        chosen = jnp.take_along_axis(jnp.asarray(dist), jnp.clip(choices, 0, t_count - 1)[:, None], axis=1)[
+            :, 0
+        ]
+        order = jnp.argsort(jnp.where((choices >= 0) & (choices < t_count), chosen, jnp.inf), stable=True)
+    else:
+        order = jnp.arange(n)
     reach = jnp.ones((n, t_count), bool) if reachable is None else jnp.asarray(reachable)
 
     def body(k, carry):

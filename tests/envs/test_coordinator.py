@@ -161,6 +161,17 @@ def test_learned_assignment_conflicts_and_ignored_choices(abc):
     assert np.asarray(ts.arm_task).tolist() == [-1, 0, -1]
     ts = f(_state(process=[1, 0, 0]), tasks, jnp.asarray([1, 2, 0]))  # A done: B ready, A not
     assert np.asarray(ts.arm_task).tolist() == [1, 2, -1]
+    # With tip-target distances, a conflict goes to the arm nearest to the chosen target; the
+    # distances to tasks nobody chose, and of arms choosing nothing, do not matter.
+    dist = jnp.asarray([[0.30, 0.0, 0.0], [0.10, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    ts = f(_state(), tasks, jnp.asarray([0, 0, -1]), None, None, dist)
+    assert np.asarray(ts.arm_task).tolist() == [-1, 0, -1]
+    ts = f(_state(), tasks, jnp.asarray([0, 0, 0]), None, None, dist)  # arm 2 is at A's target
+    assert np.asarray(ts.arm_task).tolist() == [-1, -1, 0]
+    ts = f(_state(), tasks, jnp.asarray([0, 0, -1]), None, None, jnp.zeros((3, 3)))  # a tie: index
+    assert np.asarray(ts.arm_task).tolist() == [0, -1, -1]
+    ts = f(_state(), tasks, jnp.asarray([0, 0, -1]), None, jnp.asarray([0, 1, 2]), dist)  # fixed order wins
+    assert np.asarray(ts.arm_task).tolist() == [0, -1, -1]
 
 
 # --------------------------------------------------------------------------- progress

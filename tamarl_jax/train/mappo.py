@@ -406,6 +406,12 @@ def make_mappo(cfg: MAPPOConfig, env: MultiArmEnv, num_envs: int, data_shards: i
             pg = -jnp.mean(jnp.minimum(ratio * a, jnp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * a))
             entropy = jnp.mean(ent)
             actor_loss = pg - cfg.entropy_coef * entropy - cfg.coord_entropy_coef * jnp.mean(coord_ent)
+            # Arm-steps where the coordinator has a real choice (>= 2 allowed): everywhere else its
+            # entropy is exactly 0, so coord_entropy / coord_decision_frac is the entropy per decision.
+            if cfg.hierarchy:
+                decision_frac = jnp.mean(jnp.sum(allowed_choices(batch["obs"]), axis=-1) >= 2)
+            else:
+                decision_frac = jnp.zeros(())
             v, cv = values(critic_p, gs_n)
 
             def vloss(pred, old, target):
@@ -437,6 +443,7 @@ def make_mappo(cfg: MAPPOConfig, env: MultiArmEnv, num_envs: int, data_shards: i
                 approx_kl=jnp.mean((ratio - 1.0) - log_ratio),
                 clip_frac=jnp.mean(jnp.abs(ratio - 1.0) > cfg.clip_eps),
                 coord_entropy=jnp.mean(coord_ent),
+                coord_decision_frac=decision_frac.astype(jnp.float32),
             )
             return actor_loss + critic_loss, stats
 

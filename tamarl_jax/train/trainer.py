@@ -145,6 +145,12 @@ def chunk_record(cfg: tc.TrainConfig, metrics: dict, num_agents: int, wall: floa
     for k, v in m.items():
         if k not in sums and k != "nonfinite":
             row[f"learn/{k}"] = v.mean(axis=1)
+    if "coord_entropy" in m and "coord_decision_frac" in m:
+        # The coordinator's entropy is 0 wherever it has one allowed choice (most arm-steps), so the mean
+        # over all arm-steps says little; per decision point (>= 2 allowed choices), 0 where none came.
+        frac = m["coord_decision_frac"].mean(axis=1)
+        ent = m["coord_entropy"].mean(axis=1)
+        row["learn/coord_entropy_per_decision"] = np.where(frac > 0, ent / np.maximum(frac, 1e-30), 0.0)
     row["train/nonfinite"] = m["nonfinite"].sum(axis=1)
     row["time/chunk_s"] = wall
     row["time/env_steps_per_s"] = cfg.seeds * cfg.updates_per_chunk * cfg.env_steps_per_update / wall

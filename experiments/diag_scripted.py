@@ -159,6 +159,8 @@ if __name__ == "__main__":
         ga=lambda: make_env("simple", safety="active"),
         la=lambda: make_env("simple", safety="active", coordinator="learned"),
         lm=lambda: make_env("simple", safety="monitor", coordinator="learned"),
+        # the learned coordinator with conflicts going to the nearest arm (EnvConfig.learned_conflicts)
+        lan=lambda: make_env("simple", safety="active", coordinator="learned", learned_conflicts="nearest"),
     )
     for w in which:
         env = envs[w]()

@@ -45,7 +45,12 @@ class EnvConfig:
     max_steps: int = 400  # episode length in control steps (time limit -> truncated)
     reach_margin: float = 0.97  # arm i may take target k only if |target - base| <= margin * reach
     coordinator: str = "greedy"  # "greedy" | "topology" | "learned" (see .coordinator)
-    arm_priority: tuple[int, ...] | None = None  # learned-assignment conflict order (None: nearest arm)
+    # Learned-assignment conflicts (several free arms choose one ready process): "index" gives it to the
+    # first in arm_priority (None: arm index), "nearest" to the arm whose tip is nearest its target.
+    # Why both (experiments/README.md): "index" traps a scripted policy on simple (3 of 4 tasks, 4 of 4
+    # with "nearest"), but its fixed pairing of arms and tasks learned faster in a short CPU run.
+    learned_conflicts: str = "index"
+    arm_priority: tuple[int, ...] | None = None  # the "index" rule's order (None: 0..N-1)
     # ----------------------------------------------------------------- rewards (per agent, see .rewards)
     reward_progress: float = 10.0  # per metre of decrease of the tip-to-assigned-target distance
     reward_process: float = 1.0  # to the arm that completes a process
@@ -232,6 +237,8 @@ def validate(cfg: EnvConfig) -> None:
             raise ValueError(f"arm_priority has {len(cfg.arm_priority)} entries but the scene {n} arms")
         if sorted(cfg.arm_priority) != list(range(n)):
             raise ValueError(f"arm_priority must be a permutation of range({n}), got {cfg.arm_priority}")
+    if cfg.learned_conflicts not in ("index", "nearest"):
+        raise ValueError(f"learned_conflicts must be 'index' or 'nearest', got {cfg.learned_conflicts!r}")
     if cfg.coordinator not in COORDINATORS:
         raise ValueError(f"coordinator must be one of {COORDINATORS}, got {cfg.coordinator!r}")
     for name in _COEFS:

@@ -16,11 +16,12 @@ Coordinators return a new :class:`TaskState`; they never unassign and never touc
 - :func:`topology_assign`: the same, restricted by the **angular-order rule** below.
 - :func:`apply_learned_assignment`: a learner's per-arm choice ``choices [N]`` in [-1, T-1] (-1: none);
   choices of busy arms, of non-ready or unreachable tasks are ignored; when several arms choose one
-  task, the nearest (tip distance to its target, given ``dist``) gets it, or the first in a fixed
-  ``arm_order``. Why nearest: with the arm index deciding, on ``simple`` arm 0 took the last process
-  of T8 from arm 3, which had done T8's first two and held its tip at the target, and could not reach
-  it from where it was (scripted IK policy: 3 of 4 tasks in every episode, against 4 of 4 with the
-  greedy coordinator, experiments/README.md). :func:`choice_mask` says which
+  task, the first in a fixed ``arm_order`` gets it, or (given ``dist``) the nearest (tip distance to
+  its target). Why both (``EnvConfig.learned_conflicts``): with the arm index deciding, on ``simple``
+  arm 0 took the last process of T8 from arm 3, which had done T8's first two and held its tip at the
+  target, and could not reach it from where it was (scripted IK policy: 3 of 4 tasks in every
+  episode; 4 of 4 with the nearest arm deciding, as with the greedy coordinator); but the fixed
+  pairing learned faster in a short CPU training (experiments/README.md). :func:`choice_mask` says which
   choices a learner may make: a free arm with a ready process in reach takes one of them; "none" is
   left only where nothing is available (unless the learner is allowed to decline, an ablation).
 

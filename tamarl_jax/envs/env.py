@@ -397,10 +397,12 @@ class MultiArmEnv:
         acc = {k: jnp.where(restart, 0.0, v) for k, v in state.metrics.items()}
         rng, k_reset, k_obs = jax.random.split(info["rng"], 3)
         ts = info["task"]
-        if cfg.coordinator == "learned":  # conflicts: the configured arm order, else the nearest arm
-            seen = self._distances(tip_positions(state.data, idx), self._targets(info))
-            order = None if cfg.arm_priority is None else st.arm_order
-            ts = co.apply_learned_assignment(ts, tk, action.assign, st.reachable, order, seen)
+        if cfg.coordinator == "learned":  # conflicts: EnvConfig.learned_conflicts
+            if cfg.learned_conflicts == "nearest":
+                seen = self._distances(tip_positions(state.data, idx), self._targets(info))
+                ts = co.apply_learned_assignment(ts, tk, action.assign, st.reachable, None, seen)
+            else:
+                ts = co.apply_learned_assignment(ts, tk, action.assign, st.reachable, st.arm_order)
 
         # ---- commands: clip, rate limit, faults, safety
         prev = info["prev_commands"]

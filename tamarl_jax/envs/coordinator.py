@@ -225,9 +225,7 @@ def apply_learned_assignment(
     if arm_order is not None:
         order = jnp.asarray(arm_order, jnp.int32)
     elif dist is not None:
-        chosen = jnp.take_along_axis(jnp.asarray(dist), jnp.clip(choices, 0, t_count - 1)[:, None], axis=1)[
-            :, 0
-        ]
+        chosen = jnp.asarray(dist)[jnp.arange(n), jnp.clip(choices, 0, t_count - 1)]
         order = jnp.argsort(jnp.where((choices >= 0) & (choices < t_count), chosen, jnp.inf), stable=True)
     else:
         order = jnp.arange(n)

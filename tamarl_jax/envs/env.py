@@ -397,9 +397,10 @@ class MultiArmEnv:
         acc = {k: jnp.where(restart, 0.0, v) for k, v in state.metrics.items()}
         rng, k_reset, k_obs = jax.random.split(info["rng"], 3)
         ts = info["task"]
+        prev_tips = tip_positions(state.data, idx)  # where the agents saw the tips
         if cfg.coordinator == "learned":  # conflicts: EnvConfig.learned_conflicts
             if cfg.learned_conflicts == "nearest":
-                seen = self._distances(tip_positions(state.data, idx), self._targets(info))
+                seen = self._distances(prev_tips, self._targets(info))
                 ts = co.apply_learned_assignment(ts, tk, action.assign, st.reachable, None, seen)
             else:
                 ts = co.apply_learned_assignment(ts, tk, action.assign, st.reachable, st.arm_order)
@@ -438,7 +439,7 @@ class MultiArmEnv:
             )
         else:
             collided, arm_arm, self_hit, static = collisions(cfg, topo.clearance, st.link_radius)
-        prev_tips, tips = tip_positions(state.data, idx), tip_positions(data, idx)
+        tips = tip_positions(data, idx)
         letters, non_generic = braid_letters(prev_tips[:, :2], tips[:, :2], cfg.braid_axis_angle)
         # Insert this step's few letters into the reduced word (O(C) each; reduce_word would rescan
         # the whole word twice per step). More than MAX_STEP_LETTERS swaps in one step sets overflow.

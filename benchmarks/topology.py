@@ -42,6 +42,26 @@ def random_centerlines(key, batch: int, n_arms: int, n_seg: int, dtype) -> jax.A
     return jnp.concatenate([jnp.broadcast_to(base[None, :, None, :], (batch, n_arms, 1, 3)), pts], axis=2)
 
 
+def hard_centerlines(x: jax.Array) -> jax.Array:
+    """The random batch with a hard case in every environment, cycling through four kinds: a vertex
+    shared by two arms, a zero-length segment, two vertices 1 micrometre apart, and arms 0 and 1
+    replaced by a straight arm and a helix wound 2.7 times around it (linking beyond +-1, so the
+    kernel's running product must count its turns). The kernel's degenerate-input guards
+    must give the XLA pass's finite numbers on all of them (``--hard-cases``)."""
+    b, n, v, _ = x.shape
+    kind = jnp.arange(b) % 4
+    shared = x.at[:, 1, v // 2].set(x[:, 0, v // 2 - 1])
+    zero_len = x.at[:, n - 1, v // 2 + 1].set(x[:, n - 1, v // 2])
+    near = x.at[:, 1, v // 2].set(x[:, 0, v // 2] + jnp.asarray([1e-6, 0.0, 0.0], x.dtype))
+    s = jnp.linspace(0.0, 1.0, v, dtype=x.dtype)
+    phase = 2 * jnp.pi * 2.7 * s
+    straight = jnp.stack([0.05 * jnp.sin(9 * s), 0 * s, 2 * s], -1)
+    helix = jnp.stack([0.3 * jnp.cos(phase), 0.3 * jnp.sin(phase), 2 * s], -1)
+    wound = x.at[:, 0].set(straight).at[:, 1].set(helix)
+    pick = lambda k: (kind == k)[:, None, None, None]
+    return jnp.where(pick(0), shared, jnp.where(pick(1), zero_len, jnp.where(pick(2), near, wound)))
+
+
 def naive_pass(c):
     """All N x N ordered arm pairs through gauss_linking, writhe separately (the baseline)."""
     all_pairs = jax.vmap(jax.vmap(gauss_linking, (None, 0)), (0, None))  # [N], [N] -> [N, N]
@@ -73,6 +93,12 @@ KERNEL_VARIANTS = {
     "k_u2": dict(unroll=2),  # two-step body for arm j's walk (no carry copies)
     "k_rcp": dict(approx_div=True),  # the clearance's divisions by approximate reciprocals
     "k_rcp_u2": dict(approx_div=True, unroll=2),
+    "k_rsq": dict(approx_rsqrt=True),  # reciprocal square roots as one MUFU instruction each
+    "k_noflag": dict(corner_flags=False),  # zero corners rejected through their NaN alone
+    "k_u2_r2": dict(unroll=2, rescale_every=2),  # renormalise the running product every second step
+    # every cut at once
+    "k_lean": dict(unroll=2, rescale_every=2, approx_div=True, approx_rsqrt=True, corner_flags=False),
+    "k_lean_flags": dict(unroll=2, rescale_every=2, approx_div=True, approx_rsqrt=True),
     "k_w8_b256": dict(num_warps=8, block=256),
     "k_link_only": dict(only="linking"),  # breakdown: not the full result
     "k_clear_only": dict(only="clearance"),
@@ -150,6 +176,10 @@ def main(argv=None) -> list[dict]:
         help="also time these kernel variants (GPU only), with their max |difference| from the XLA pass",
     )  # fmt: skip
     p.add_argument("--kernel-parts", action="store_true", help="time the kernel path's stages alone (GPU)")
+    p.add_argument(
+        "--hard-cases", action="store_true",
+        help="also check every kernel pass on hard_centerlines (finite, max |difference| from XLA)",
+    )  # fmt: skip
     p.add_argument("--x64", action="store_true", help="float64 instead of float32")
     p.add_argument("--json", type=str, default=None, help="write the rows to this JSON file")
     args = p.parse_args(argv)
@@ -191,12 +221,22 @@ def main(argv=None) -> list[dict]:
                         us_per_env=run * 1e6 / b, gpairs_per_s=pairs / run / 1e9, device=device,
                         dtype=jnp.dtype(dtype).name, max_abs_diff_vs_xla=diff,
                     )  # fmt: skip
+                    if args.hard_cases and name.startswith("k"):  # the kernel and its variants
+                        hard = hard_centerlines(x)
+                        hard_out = jax.jit(fn)(hard)
+                        finite = all(bool(jnp.isfinite(o).all()) for o in hard_out)
+                        row["hard_cases"] = dict(
+                            all_finite=finite, max_abs_diff=max_abs_diff(hard_out, jax.jit(fused_pass)(hard))
+                        )
                     rows.append(row)
                     print(
                         f"{name:>15} {n:>3} {s:>3} {b:>6} {comp:>9.2f} {row['ms_per_call']:>9.3f} "
                         f"{row['us_per_env']:>8.3f} {row['gpairs_per_s']:>9.3f} {diff:>10.2e}",
                         flush=True,
                     )
+                    if "hard_cases" in row:
+                        h = row["hard_cases"]
+                        print(f"{'':>15} hard cases: all finite {h['all_finite']}, max |diff| {h['max_abs_diff']:.2e}")
                 if args.kernel_parts:
                     for name, comp, run in kernel_parts(x, reps):
                         rows.append(dict(pass_=name, arms=n, segments=s, batch=b, compile_s=comp,

@@ -35,11 +35,17 @@ envstep) stage envstep "${T_STEP:-260}" python3 $B/env_step.py --scenarios ${STE
        --batches ${STEP_B:-16384} --variants ${STEP_V:-physics full topology} --json "$OUT/env_step.json" ;;
 parts) stage parts "${T_PARTS:-240}" bash -c "cd $B && python3 env_step_parts.py --scenario ${PARTS_S:-complex} \
        --batch ${PARTS_B:-16384} --steps 10 --warm 10 --repeats 2 --json $OUT/parts.json" ;;
-topo) stage topo "${T_TOPO:-150}" python3 $B/topology.py --arms ${TOPO_N:-4 6 10} --segments 12 --batches 16384 \
-       --kernel --kernel-variants ${TOPO_V:-k_nofma k_u2 k_rcp k_rcp_u2} --kernel-parts --reps 30 --json "$OUT/topology.json" ;;
+topo) # SM clock, power and throttle reasons sampled every 250 ms while the kernels run (host-timed
+      # milliseconds against ncu's at the boost clock)
+      nvidia-smi --query-gpu=timestamp,clocks.sm,clocks.max.sm,power.draw,power.limit,temperature.gpu,clocks_throttle_reasons.active \
+        --format=csv -lms 250 > "$OUT/clocks_topo.csv" 2>&1 & SMI=$!
+      stage topo "${T_TOPO:-150}" python3 $B/topology.py --arms ${TOPO_N:-4 6 10} --segments 12 --batches 16384 \
+       --kernel --kernel-variants ${TOPO_V:-k_nofma k_u2 k_rcp k_rcp_u2} --kernel-parts --hard-cases --reps 30 \
+       --json "$OUT/topology.json"
+      kill $SMI 2>/dev/null ;;
 ncu) stage ncu "${T_NCU:-180}" bash -c "ncu --clock-control none -k regex:topology_grid --launch-skip 2 \
        --launch-count 1 --set full -f -o $OUT/ncu_topology python3 $B/topology.py --arms 10 --segments 12 \
-       --batches 16384 --kernel --reps 3 && ncu -i $OUT/ncu_topology.ncu-rep --page details \
+       --batches 16384 ${NCU_ARGS:---kernel} --reps 3 && ncu -i $OUT/ncu_topology.ncu-rep --page details \
        > $OUT/ncu_topology_details.txt && ncu -i $OUT/ncu_topology.ncu-rep --page source --csv \
        --print-source sass > $OUT/ncu_topology_sass.csv; tail -c 30000 $OUT/ncu_topology_details.txt" ;;
 physweep) stage physweep "${T_PHYS:-300}" python3 $B/env.py --scenarios ${PHYS_S:-simple} --batches ${ENV_B:-16384} \

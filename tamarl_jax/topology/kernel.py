@@ -80,6 +80,23 @@ def _rcp_ptx(x):
     return out
 
 
+def _rsqrt_ptx(x):
+    """1 / sqrt(x) as one MUFU instruction (PTX ``rsqrt.approx.ftz.f32``, relative error under
+    2^-22.9); ``lax.rsqrt`` goes through libdevice, which adds the denormal handling around it. A
+    denormal or zero input gives +inf, so a zero vector still yields NaN components (see
+    :meth:`_Ops.unit`)."""
+    from jax.experimental.pallas import triton as pl_triton
+
+    (out,) = pl_triton.elementwise_inline_asm(
+        "rsqrt.approx.ftz.f32 $0, $1;",
+        args=[x],
+        constraints="=f,f",
+        pack=1,
+        result_shape_dtypes=[jax.ShapeDtypeStruct(x.shape, x.dtype)],
+    )
+    return out
+
+
 def _div_ptx(num, den):
     """num / den as num times the approximate reciprocal."""
     return num * _rcp_ptx(den)
@@ -91,10 +108,10 @@ def _div_plain(num, den):
 
 class _Ops:
     """Vector arithmetic of the kernel on (x, y, z) tuples, every product-sum through ``fma`` and
-    every division of the distance through ``div``."""
+    every division of the distance through ``div``, every reciprocal square root through ``rsqrt``."""
 
-    def __init__(self, fma, div=_div_plain):
-        self.fma, self.div = fma, div
+    def __init__(self, fma, div=_div_plain, rsqrt=jax.lax.rsqrt):
+        self.fma, self.div, self.rsqrt = fma, div, rsqrt
 
     def dot(self, p, q, add=None):
         """p . q (+ add), two FMA and one multiply (or three FMA with ``add``)."""
@@ -114,7 +131,7 @@ class _Ops:
         consumer, :meth:`corner_factor`, selects (1, 0) for flagged pairs, so no NaN gets past it
         (one select less per corner than guarding the rsqrt)."""
         sq = self.dot(v, v)
-        inv = jax.lax.rsqrt(sq)
+        inv = self.rsqrt(sq)
         return (v[0] * inv, v[1] * inv, v[2] * inv), sq > _g._tiny(sq.dtype)
 
     def corner_factor(self, a, b, c, d, ok):
@@ -156,18 +173,20 @@ class _Ops:
         return self.dot(gap, gap)
 
 
-def _loop(lo, hi, body, carry, unroll: bool | int):
+def _loop(lo, hi, body, carry, unroll: bool | int, first=None):
     """``fori_loop``, or the same loop unrolled in Python (straight-line code that Triton can
     schedule across iterations; static bounds), or (``unroll=2``, static bounds) a loop whose body
     takes two steps: the second step's results land in the carry's registers, where a one-step
-    body must copy the next carry (ncu: 12 MOV per segment pair in kernel v4)."""
+    body must copy the next carry (ncu: 12 MOV per segment pair in kernel v4). ``first``: the
+    body of the first of each two steps, where it differs (default ``body``)."""
+    first = body if first is None else first
     if unroll is True:
         for i in range(lo, hi):
             carry = body(i, carry)
         return carry
     if unroll == 2:
         carry = jax.lax.fori_loop(
-            0, (hi - lo) // 2, lambda i, c: body(lo + 2 * i + 1, body(lo + 2 * i, c)), carry
+            0, (hi - lo) // 2, lambda i, c: body(lo + 2 * i + 1, first(lo + 2 * i, c)), carry
         )
         return body(hi - 1, carry) if (hi - lo) % 2 else carry
     return jax.lax.fori_loop(lo, hi, body, carry)
@@ -184,6 +203,8 @@ def _walk(
     ops: _Ops,
     unroll: bool | str | int = False,
     only=None,
+    corner_flags: bool = True,
+    rescale_every: int = 1,
 ):
     """Summed Omega and min squared distance over one arm pair's (or one arm's) segment grid.
 
@@ -196,7 +217,12 @@ def _walk(
     imaginary parts alone, and the row's angle is atan2 of the product plus 2 pi per crossing.
 
     ``only``: "linking" or "clearance" computes just that part (the other output stays 0 / inf), for
-    the benchmark's breakdown of the kernel's time.
+    the benchmark's breakdown of the kernel's time. ``corner_flags=False`` drops the four
+    zero-corner flags from a quadrilateral's validity: a zero corner's NaN components make its
+    factor NaN, which the factor's own magnitude test (a comparison, false for NaN) rejects anyway.
+    ``rescale_every=2`` (with ``unroll=2``) renormalises the running product every second step:
+    a factor's squared magnitude lies in (tiny, 17^2], so two unnormalised steps stay finite and
+    normal in float32.
     """
     dtype = a_ref.dtype
     inf = jnp.asarray(jnp.inf, dtype)
@@ -221,7 +247,7 @@ def _walk(
         ud, okd = ops.unit(_g._sub(p3, p2))
         one, zero = jnp.ones_like(a), jnp.zeros_like(a)
 
-        def l_body(l, carry):
+        def l_body(l, carry, rescale=True):
             pre, pim, wraps, dist_acc, p3, ua, oka, ud, okd = carry
             p4 = vertex(b_ref, l + 1)
             vb = _g._sub(p4, p1)
@@ -231,11 +257,14 @@ def _walk(
             if only == "clearance":
                 zre, zim = one, zero
             else:
-                zre, zim = ops.corner_factor(ua, ub, uc, ud, pair_ok & oka & okb & okc & okd)
+                ok = (pair_ok & oka & okb & okc & okd) if corner_flags else pair_ok
+                zre, zim = ops.corner_factor(ua, ub, uc, ud, ok)
             nre, nim = ops.fma(pre, zre, -(pim * zim)), ops.fma(pre, zim, pim * zre)
             wraps = wraps + jnp.where((zim > 0) & (pim >= 0) & (nim < 0), 1.0, 0.0)
             wraps = wraps - jnp.where((zim < 0) & (pim < 0) & (nim >= 0), 1.0, 0.0)
-            scale = jax.lax.rsqrt(jnp.maximum(ops.fma(nre, nre, nim * nim), tiny))  # keep |product| = 1
+            if rescale:  # keep |product| = 1
+                scale = ops.rsqrt(jnp.maximum(ops.fma(nre, nre, nim * nim), tiny))
+                nre, nim = nre * scale, nim * scale
             if only == "linking":
                 dist = inf
             else:
@@ -244,14 +273,15 @@ def _walk(
                 dist = jnp.where(
                     pair_ok, ops.distance_sq_row(d1, a, a6, inv_a, a_ok, neg_vb, _g._sub(p3, p4)), inf
                 )
-            return nre * scale, nim * scale, wraps, jnp.minimum(dist_acc, dist), p4, ub, okb, uc, okc
+            return nre, nim, wraps, jnp.minimum(dist_acc, dist), p4, ub, okb, uc, okc
 
         carry = (one, zero, zero, dist_acc, p3, ua, oka, ud, okd)
         if unroll is True or (unroll == "inner" and not self_pairs):
             inner = True
         else:  # self pairs start at l0 = k + 2, traced in the outer loop: no static bounds there
             inner = 2 if (unroll == 2 and not self_pairs) else False
-        pre, pim, wraps, dist_acc, *_ = _loop(l0, n_seg, l_body, carry, inner)
+        first = functools.partial(l_body, rescale=False) if (inner == 2 and rescale_every == 2) else None
+        pre, pim, wraps, dist_acc, *_ = _loop(l0, n_seg, l_body, carry, inner, first)
         row_omega = -2.0 * (jnp.arctan2(pim, pre) + two_pi * wraps)
         return omega_acc + row_omega, dist_acc
 
@@ -273,14 +303,22 @@ def _grid_kernel(
     only,
     fma: bool,
     approx_div: bool,
+    approx_rsqrt: bool,
+    corner_flags: bool,
+    rescale_every: int,
 ):
     """Program (i, j, q): arms i and j of environment block q. i < j walks the arm pair, i == j the
     arm's own non-adjacent pairs (writhe, self-clearance); i > j returns at once, unwritten."""
     i, j = pl.program_id(0), pl.program_id(1)
 
     def write(self_pairs):
-        ops = _Ops(_fma_ptx if fma else _fma_plain, _div_ptx if approx_div else _div_plain)
-        opts = dict(n_seg=n_seg, self_pairs=self_pairs, ops=ops, unroll=unroll, only=only)
+        ops = _Ops(
+            _fma_ptx if fma else _fma_plain,
+            _div_ptx if approx_div else _div_plain,
+            _rsqrt_ptx if approx_rsqrt else jax.lax.rsqrt,
+        )
+        opts = dict(n_seg=n_seg, self_pairs=self_pairs, ops=ops, unroll=unroll, only=only,
+                    corner_flags=corner_flags, rescale_every=rescale_every)  # fmt: skip
         omega, dist = _walk(a_ref, b_ref, ma_ref, mb_ref, **opts)
         omega_ref[0, :] = omega
         dist_ref[0, :] = dist
@@ -316,6 +354,9 @@ def _launch(
     only,
     fma,
     approx_div=False,
+    approx_rsqrt=False,
+    corner_flags=True,
+    rescale_every=1,
 ):
     """The kernel over grid (arm i, arm j, env block) -> (Omega, min dist^2), each [N, N, E'];
     entries i > j are unwritten."""
@@ -329,8 +370,9 @@ def _launch(
     out_shape = jax.ShapeDtypeStruct((n, n, 1, e_pad), rows.dtype)
     omega, dist = pl.pallas_call(
         functools.partial(
-            _grid_kernel, n_seg=n_seg, unroll=unroll, only=only, fma=fma, approx_div=approx_div
-        ),
+            _grid_kernel, n_seg=n_seg, unroll=unroll, only=only, fma=fma, approx_div=approx_div,
+            approx_rsqrt=approx_rsqrt, corner_flags=corner_flags, rescale_every=rescale_every,
+        ),  # fmt: skip
         grid=(n, n, e_pad // block),
         in_specs=[arm_i, arm_j, mask_i, mask_j],
         out_specs=[out_spec, out_spec],
@@ -372,6 +414,9 @@ def topology_features_kernel(
     only: str | None = None,
     fma: bool | None = None,
     approx_div: bool = False,
+    approx_rsqrt: bool = False,
+    corner_flags: bool = True,
+    rescale_every: int = 1,
 ) -> _g.TopologyFeatures:
     """Same result as :func:`topology_features` through the Pallas kernel (GPU, or ``interpret``).
 
@@ -383,7 +428,8 @@ def topology_features_kernel(
     (default: on when compiled for a GPU in float32; the interpreter cannot run PTX, so there the
     same formulas run unfused). ``approx_div``: the clearance's two divisions per segment pair by
     the hardware's approximate reciprocal (PTX, compiled float32 only; off by default until
-    measured). Accepts any leading batch shape; the batch is flattened onto the
+    measured). ``approx_rsqrt``: every reciprocal square root as one ``rsqrt.approx.ftz`` (PTX, same
+    conditions). ``corner_flags``, ``rescale_every``: see :func:`_walk`. Accepts any leading batch shape; the batch is flattened onto the
     kernel's vector lanes. The only work outside the kernel is one transpose to the batch-minor
     layout and the symmetric assembly of its [N, N] outputs. Forward
     only: its gradient is the XLA pass's (see features).
@@ -397,9 +443,13 @@ def topology_features_kernel(
         raise ValueError("fma=True needs a compiled float32 kernel (no interpreter, no float64)")
     flat_c, flat_m = c.reshape((-1, n, v, 3)), m.reshape((-1, n, v - 1))
     rows, mask_rows = _prepare(flat_c, flat_m, block)
-    if approx_div and (interpret or c.dtype != jnp.float32):
-        raise ValueError("approx_div=True needs a compiled float32 kernel (no interpreter, no float64)")
+    for name, on in (("approx_div", approx_div), ("approx_rsqrt", approx_rsqrt)):
+        if on and (interpret or c.dtype != jnp.float32):
+            raise ValueError(f"{name}=True needs a compiled float32 kernel (no interpreter, no float64)")
+    if rescale_every not in (1, 2) or (rescale_every == 2 and unroll != 2):
+        raise ValueError(f"rescale_every must be 1, or 2 with unroll=2; got {rescale_every} with unroll={unroll!r}")
     opts = dict(interpret=interpret, block=block, num_warps=num_warps, unroll=unroll, only=only, fma=fma,
-                approx_div=approx_div)  # fmt: skip
+                approx_div=approx_div, approx_rsqrt=approx_rsqrt, corner_flags=corner_flags,
+                rescale_every=rescale_every)  # fmt: skip
     out = _assemble(*_launch(rows, mask_rows, **opts), flat_c.shape[0])
     return jax.tree.map(lambda x: x.reshape(batch + x.shape[1:]), out)

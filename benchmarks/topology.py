@@ -126,10 +126,18 @@ def kernel_parts(x, reps: int) -> list[tuple[str, float, float]]:
     opts = dict(interpret=cpu, block=K.BLOCK_ENVS, num_warps=None, unroll=False, only=None, fma=not cpu)
     prepared = jax.jit(lambda x: K._prepare(x, m, K.BLOCK_ENVS))(x)
     launched = jax.jit(lambda a: K._launch(*a, **opts))(prepared)
+    e, n, v, _ = x.shape
+    omega_em = jnp.moveaxis(launched[0][..., :e], -1, 0)  # env-major copies of the kernel's outputs
     stages = [
         ("k_prepare", lambda x: K._prepare(x, m, K.BLOCK_ENVS), x),
+        # the two halves of the layout change alone: the vertex rows, the mask rows
+        ("k_prep_rows", lambda x: jnp.transpose(x.reshape(e, n * v * 3)).reshape(n, 3 * v, e), x),
+        ("k_prep_mask", lambda m: jnp.transpose(m.reshape(e, -1).astype(x.dtype)).reshape(n, v - 1, e), m),
         ("k_launch", lambda a: K._launch(*a, **opts), prepared),
         ("k_assemble", lambda a: K._assemble(*a, x.shape[0]), launched),
+        # the assembly's two transposes alone, and a plain [N, N, E] -> [E, N, N] copy
+        ("k_asm_transp", lambda a: [jnp.moveaxis(t[..., :e], -1, 0) for t in a], launched),
+        ("k_asm_envmajor", lambda o: o + jnp.swapaxes(o, 1, 2), omega_em),
     ]
     out = []
     for name, fn, arg in stages:
@@ -236,7 +244,8 @@ def main(argv=None) -> list[dict]:
                     )
                     if "hard_cases" in row:
                         h = row["hard_cases"]
-                        print(f"{'':>15} hard cases: all finite {h['all_finite']}, max |diff| {h['max_abs_diff']:.2e}")
+                        print(f"{'':>15} hard cases: all finite {h['all_finite']}, ", end="")
+                        print(f"max |diff| {h['max_abs_diff']:.2e}")
                 if args.kernel_parts:
                     for name, comp, run in kernel_parts(x, reps):
                         rows.append(dict(pass_=name, arms=n, segments=s, batch=b, compile_s=comp,

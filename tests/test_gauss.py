@@ -475,11 +475,17 @@ def test_unrolled_kernel_equals_the_looped_kernel_in_the_interpreter():
     both_mask = jnp.concatenate([mask, jnp.ones_like(mask)])
     ref2 = topology_features_kernel(both, both_mask, interpret=True, block=8)
     assert all(np.isfinite(x).all() for x in jax.tree.leaves(ref2))
-    lean = [dict(unroll=2, rescale_every=2), dict(corner_flags=False), dict(unroll=2, rescale_every=2, corner_flags=False)]
+    lean = [
+        dict(unroll=2, rescale_every=2),
+        dict(corner_flags=False),
+        dict(unroll=2, rescale_every=2, corner_flags=False),
+    ]
     for opts in lean:
         out = topology_features_kernel(both, both_mask, interpret=True, block=8, **opts)
         for name in ("linking", "writhe", "clearance"):
-            np.testing.assert_allclose(getattr(out, name), getattr(ref2, name), atol=1e-6, err_msg=f"{name} {opts}")
+            np.testing.assert_allclose(
+                getattr(out, name), getattr(ref2, name), atol=1e-6, err_msg=f"{name} {opts}"
+            )
     with pytest.raises(ValueError, match="rescale_every"):
         topology_features_kernel(arms, mask, interpret=True, block=8, rescale_every=2)
     # The benchmark's breakdown switch: each half alone gives its own outputs unchanged.
@@ -495,7 +501,9 @@ def test_unrolled_kernel_equals_the_looped_kernel_in_the_interpreter():
         topology_features_kernel(arms, mask, interpret=True, block=8, approx_div=True)
     with pytest.raises(ValueError, match="approx_rsqrt"):
         topology_features_kernel(arms, mask, interpret=True, block=8, approx_rsqrt=True)
-    every_cut = dict(fma=True, approx_div=True, approx_rsqrt=True, unroll=2, rescale_every=2, corner_flags=False)
+    every_cut = dict(
+        fma=True, approx_div=True, approx_rsqrt=True, unroll=2, rescale_every=2, corner_flags=False
+    )
     for opts in (dict(fma=True), dict(fma=True, approx_div=True, unroll=2), every_cut):
         jaxpr = jax.make_jaxpr(lambda c, o=opts: topology_features_kernel(c, mask, block=8, **o))(arms)
         assert "elementwise_inline_asm" in str(jaxpr), opts

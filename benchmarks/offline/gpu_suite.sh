@@ -2,7 +2,7 @@
 # The GPU measurements of benchmarks/RESULTS.md in one batched command, each stage under its own time
 # limit, writing what it measured to $OUT (default ./gpu_out) as soon as it is done:
 #
-#     STAGES="info topo ncu env envstep parts physweep sweep trainbench runs" bash benchmarks/offline/gpu_suite.sh
+#     STAGES="info topo ncu kernels env envstep parts physweep sweep trainbench runs" bash benchmarks/offline/gpu_suite.sh
 #
 # Needs the site tarball of pack_site.sh at $SITE_TAR (default .whl/site.tar.xz) unless the packages
 # are installed. Stage settings are environment variables (defaults in the case arms below), e.g.
@@ -48,6 +48,9 @@ ncu) stage ncu "${T_NCU:-180}" bash -c "ncu --clock-control none -k regex:topolo
        --batches 16384 ${NCU_ARGS:---kernel} --reps 3 && ncu -i $OUT/ncu_topology.ncu-rep --page details \
        > $OUT/ncu_topology_details.txt && ncu -i $OUT/ncu_topology.ncu-rep --page source --csv \
        --print-source sass > $OUT/ncu_topology_sass.csv; tail -c 30000 $OUT/ncu_topology_details.txt" ;;
+kernels) stage kernels "${T_KER:-200}" bash -c "ncu --metrics gpu__time_duration.sum --csv python3 $B/topology.py \
+       --arms 10 --segments 12 --batches 16384 ${NCU_ARGS:---kernel} --reps 2 > $OUT/ncu_kernels.csv; \
+       grep -c . $OUT/ncu_kernels.csv" ;;  # every kernel of every pass, with its GPU time
 physweep) stage physweep "${T_PHYS:-300}" python3 $B/env.py --scenarios ${PHYS_S:-simple} --batches ${ENV_B:-16384} \
        --contacts on --engines ${PHYS_E:-mjx c-rollout} --repeats 3 --steps "${PHYS_STEPS:-100}" --compile-workers "${PHYS_W:-4}" \
        --c-threads "$(nproc)" --sweep ${PHYS_SETS:-default} --json "$OUT/physweep.json" ;;

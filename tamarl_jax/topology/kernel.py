@@ -370,8 +370,15 @@ def _launch(
     out_shape = jax.ShapeDtypeStruct((n, n, 1, e_pad), rows.dtype)
     omega, dist = pl.pallas_call(
         functools.partial(
-            _grid_kernel, n_seg=n_seg, unroll=unroll, only=only, fma=fma, approx_div=approx_div,
-            approx_rsqrt=approx_rsqrt, corner_flags=corner_flags, rescale_every=rescale_every,
+            _grid_kernel,
+            n_seg=n_seg,
+            unroll=unroll,
+            only=only,
+            fma=fma,
+            approx_div=approx_div,
+            approx_rsqrt=approx_rsqrt,
+            corner_flags=corner_flags,
+            rescale_every=rescale_every,
         ),  # fmt: skip
         grid=(n, n, e_pad // block),
         in_specs=[arm_i, arm_j, mask_i, mask_j],
@@ -429,10 +436,10 @@ def topology_features_kernel(
     same formulas run unfused). ``approx_div``: the clearance's two divisions per segment pair by
     the hardware's approximate reciprocal (PTX, compiled float32 only; off by default until
     measured). ``approx_rsqrt``: every reciprocal square root as one ``rsqrt.approx.ftz`` (PTX, same
-    conditions). ``corner_flags``, ``rescale_every``: see :func:`_walk`. Accepts any leading batch shape; the batch is flattened onto the
-    kernel's vector lanes. The only work outside the kernel is one transpose to the batch-minor
-    layout and the symmetric assembly of its [N, N] outputs. Forward
-    only: its gradient is the XLA pass's (see features).
+    conditions). ``corner_flags``, ``rescale_every``: see :func:`_walk`. Accepts any leading batch
+    shape; the batch is flattened onto the kernel's vector lanes. The only work outside the kernel
+    is one transpose to the batch-minor layout and the symmetric assembly of its [N, N] outputs.
+    Forward only: its gradient is the XLA pass's (see features).
     """
     c = _g._as_float(centerlines)
     batch, (n, v, _) = c.shape[:-3], c.shape[-3:]
@@ -447,7 +454,9 @@ def topology_features_kernel(
         if on and (interpret or c.dtype != jnp.float32):
             raise ValueError(f"{name}=True needs a compiled float32 kernel (no interpreter, no float64)")
     if rescale_every not in (1, 2) or (rescale_every == 2 and unroll != 2):
-        raise ValueError(f"rescale_every must be 1, or 2 with unroll=2; got {rescale_every} with unroll={unroll!r}")
+        raise ValueError(
+            f"rescale_every must be 1, or 2 with unroll=2; got {rescale_every} with unroll={unroll!r}"
+        )
     opts = dict(interpret=interpret, block=block, num_warps=num_warps, unroll=unroll, only=only, fma=fma,
                 approx_div=approx_div, approx_rsqrt=approx_rsqrt, corner_flags=corner_flags,
                 rescale_every=rescale_every)  # fmt: skip

@@ -99,6 +99,10 @@ KERNEL_VARIANTS = {
     # every cut at once
     "k_lean": dict(unroll=2, rescale_every=2, approx_div=True, approx_rsqrt=True, corner_flags=False),
     "k_lean_flags": dict(unroll=2, rescale_every=2, approx_div=True, approx_rsqrt=True),
+    # every cut, and the kernel writing the final features (no XLA assembly and transposes)
+    "k_lean_direct": dict(
+        unroll=2, rescale_every=2, approx_div=True, approx_rsqrt=True, corner_flags=False, direct=True
+    ),
     "k_w8_b256": dict(num_warps=8, block=256),
     "k_link_only": dict(only="linking"),  # breakdown: not the full result
     "k_clear_only": dict(only="clearance"),
@@ -166,6 +170,18 @@ def time_fn(fn, x, reps: int) -> tuple[float, float, object]:
     return compile_s, statistics.median(runs), out
 
 
+def time_pipelined(fn, x, reps: int) -> float:
+    """Mean seconds per call of ``reps`` calls queued back to back, one wait at the end: the cost
+    inside a longer program (an env step), without the per-call wait for the host that
+    :func:`time_fn`'s blocking median includes."""
+    compiled = jax.jit(fn).lower(x).compile()
+    jax.block_until_ready(compiled(x))
+    t0 = time.perf_counter()
+    outs = [compiled(x) for _ in range(reps)]
+    jax.block_until_ready(outs)
+    return (time.perf_counter() - t0) / reps
+
+
 def segment_pairs(n_arms: int, n_seg: int) -> int:
     """Segment pairs that carry information: arm-pair linking plus non-adjacent self pairs."""
     return n_arms * (n_arms - 1) // 2 * n_seg * n_seg + n_arms * (n_seg - 1) * (n_seg - 2) // 2
@@ -201,7 +217,8 @@ def main(argv=None) -> list[dict]:
     print(f"# device {device} ({jax.device_count()} visible), jax {jax.__version__}, {platform.node()}")
     print(f"# dtype {jnp.dtype(dtype).name}, median of {reps} runs after one warm-up")
     cols = ("pass", 15), ("N", 3), ("S", 3), ("batch", 6), ("compile s", 9), ("ms/call", 9), ("us/env", 8)
-    print(" ".join(f"{name:>{width}}" for name, width in cols) + f" {'Gpairs/s':>9} {'max |diff|':>10}")
+    head = " ".join(f"{name:>{width}}" for name, width in cols)
+    print(head + f" {'Gpairs/s':>9} {'max |diff|':>10} {'ms queued':>9}")  # queued: time_pipelined
     rows = []
     key = jax.random.key(0)
     for n in args.arms:
@@ -223,11 +240,12 @@ def main(argv=None) -> list[dict]:
                         ref = out
                     # The naive pass returns (linking with self-pair diagonal, writhe): not comparable.
                     diff = float("nan") if name == "naive" or ref is None else max_abs_diff(out, ref)
+                    queued = time_pipelined(fn, x, reps)
                     pairs = segment_pairs(n, s) * b
                     row = dict(
                         pass_=name, arms=n, segments=s, batch=b, compile_s=comp, ms_per_call=run * 1e3,
                         us_per_env=run * 1e6 / b, gpairs_per_s=pairs / run / 1e9, device=device,
-                        dtype=jnp.dtype(dtype).name, max_abs_diff_vs_xla=diff,
+                        dtype=jnp.dtype(dtype).name, max_abs_diff_vs_xla=diff, ms_queued=queued * 1e3,
                     )  # fmt: skip
                     if args.hard_cases and name.startswith("k"):  # the kernel and its variants
                         hard = hard_centerlines(x)
@@ -239,7 +257,8 @@ def main(argv=None) -> list[dict]:
                     rows.append(row)
                     print(
                         f"{name:>15} {n:>3} {s:>3} {b:>6} {comp:>9.2f} {row['ms_per_call']:>9.3f} "
-                        f"{row['us_per_env']:>8.3f} {row['gpairs_per_s']:>9.3f} {diff:>10.2e}",
+                        f"{row['us_per_env']:>8.3f} {row['gpairs_per_s']:>9.3f} {diff:>10.2e} "
+                        f"{queued * 1e3:>9.3f}",
                         flush=True,
                     )
                     if "hard_cases" in row:

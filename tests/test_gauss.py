@@ -479,6 +479,7 @@ def test_unrolled_kernel_equals_the_looped_kernel_in_the_interpreter():
         dict(unroll=2, rescale_every=2),
         dict(corner_flags=False),
         dict(unroll=2, rescale_every=2, corner_flags=False),
+        dict(direct=True),  # the kernel writes the final [E, ...] features itself
     ]
     for opts in lean:
         out = topology_features_kernel(both, both_mask, interpret=True, block=8, **opts)
@@ -502,7 +503,13 @@ def test_unrolled_kernel_equals_the_looped_kernel_in_the_interpreter():
     with pytest.raises(ValueError, match="approx_rsqrt"):
         topology_features_kernel(arms, mask, interpret=True, block=8, approx_rsqrt=True)
     every_cut = dict(
-        fma=True, approx_div=True, approx_rsqrt=True, unroll=2, rescale_every=2, corner_flags=False
+        fma=True,
+        approx_div=True,
+        approx_rsqrt=True,
+        unroll=2,
+        rescale_every=2,
+        corner_flags=False,
+        direct=True,
     )
     for opts in (dict(fma=True), dict(fma=True, approx_div=True, unroll=2), every_cut):
         jaxpr = jax.make_jaxpr(lambda c, o=opts: topology_features_kernel(c, mask, block=8, **o))(arms)

@@ -295,9 +295,7 @@ def _grid_kernel(
     b_ref,
     ma_ref,
     mb_ref,
-    omega_ref,
-    dist_ref,
-    *,
+    *out_refs,
     n_seg: int,
     unroll,
     only,
@@ -306,9 +304,14 @@ def _grid_kernel(
     approx_rsqrt: bool,
     corner_flags: bool,
     rescale_every: int,
+    direct: bool,
 ):
     """Program (i, j, q): arms i and j of environment block q. i < j walks the arm pair, i == j the
-    arm's own non-adjacent pairs (writhe, self-clearance); i > j returns at once, unwritten."""
+    arm's own non-adjacent pairs (writhe, self-clearance); i > j returns at once, unwritten.
+
+    Outputs: ``direct``: the final features of the block's environments (linking [E, N, N], writhe
+    [E, N], clearance [E, N, N]; program (i, j) writes entries (i, j) and (j, i), strided stores that
+    replace an XLA assembly and its transposes); else Omega and min dist^2 at [i, j] of [N, N, E]."""
     i, j = pl.program_id(0), pl.program_id(1)
 
     def write(self_pairs):
@@ -320,8 +323,23 @@ def _grid_kernel(
         opts = dict(n_seg=n_seg, self_pairs=self_pairs, ops=ops, unroll=unroll, only=only,
                     corner_flags=corner_flags, rescale_every=rescale_every)  # fmt: skip
         omega, dist = _walk(a_ref, b_ref, ma_ref, mb_ref, **opts)
-        omega_ref[0, :] = omega
-        dist_ref[0, :] = dist
+        if not direct:
+            omega_ref, dist_ref = out_refs
+            omega_ref[0, :] = omega
+            dist_ref[0, :] = dist
+            return
+        lk_ref, wr_ref, cl_ref = out_refs
+        clear = _g._safe_sqrt(dist)
+        if self_pairs:
+            lk_ref[:, i, i] = jnp.zeros_like(omega)
+            wr_ref[:, i] = 2.0 * _g._INV_4PI * omega
+            cl_ref[:, i, i] = clear
+        else:
+            lk = omega * _g._INV_4PI
+            lk_ref[:, i, j] = lk
+            lk_ref[:, j, i] = lk
+            cl_ref[:, i, j] = clear
+            cl_ref[:, j, i] = clear
 
     pl.when(i < j)(lambda: write(False))
     pl.when(i == j)(lambda: write(True))
@@ -357,18 +375,26 @@ def _launch(
     approx_rsqrt=False,
     corner_flags=True,
     rescale_every=1,
+    direct=False,
 ):
-    """The kernel over grid (arm i, arm j, env block) -> (Omega, min dist^2), each [N, N, E'];
-    entries i > j are unwritten."""
+    """The kernel over grid (arm i, arm j, env block) -> (Omega, min dist^2), each [N, N, E'],
+    entries i > j unwritten; ``direct``: -> (linking, writhe, clearance), [E', ...] (see
+    :func:`_grid_kernel`)."""
     n, three_v, e_pad = rows.shape
     v, n_seg = three_v // 3, three_v // 3 - 1
     arm_i = pl.BlockSpec((None, 3 * v, block), lambda i, j, q: (i, 0, q))
     arm_j = pl.BlockSpec((None, 3 * v, block), lambda i, j, q: (j, 0, q))
     mask_i = pl.BlockSpec((None, n_seg, block), lambda i, j, q: (i, 0, q))
     mask_j = pl.BlockSpec((None, n_seg, block), lambda i, j, q: (j, 0, q))
-    out_spec = pl.BlockSpec((None, None, 1, block), lambda i, j, q: (i, j, 0, q))
-    out_shape = jax.ShapeDtypeStruct((n, n, 1, e_pad), rows.dtype)
-    omega, dist = pl.pallas_call(
+    if direct:
+        pair_spec = pl.BlockSpec((block, n, n), lambda i, j, q: (q, 0, 0))
+        out_specs = [pair_spec, pl.BlockSpec((block, n), lambda i, j, q: (q, 0)), pair_spec]
+        pair_shape = jax.ShapeDtypeStruct((e_pad, n, n), rows.dtype)
+        out_shape = [pair_shape, jax.ShapeDtypeStruct((e_pad, n), rows.dtype), pair_shape]
+    else:
+        out_specs = [pl.BlockSpec((None, None, 1, block), lambda i, j, q: (i, j, 0, q))] * 2
+        out_shape = [jax.ShapeDtypeStruct((n, n, 1, e_pad), rows.dtype)] * 2
+    out = pl.pallas_call(
         functools.partial(
             _grid_kernel,
             n_seg=n_seg,
@@ -379,16 +405,17 @@ def _launch(
             approx_rsqrt=approx_rsqrt,
             corner_flags=corner_flags,
             rescale_every=rescale_every,
+            direct=direct,
         ),  # fmt: skip
         grid=(n, n, e_pad // block),
         in_specs=[arm_i, arm_j, mask_i, mask_j],
-        out_specs=[out_spec, out_spec],
-        out_shape=[out_shape, out_shape],
+        out_specs=out_specs,
+        out_shape=out_shape,
         interpret=interpret,
         name="topology_grid",  # the kernel's name in profilers (ncu -k regex:topology_grid)
         compiler_params=None if (interpret or num_warps is None) else _triton_params(num_warps),
     )(rows, rows, mask_rows, mask_rows)
-    return omega[:, :, 0], dist[:, :, 0]
+    return tuple(out) if direct else (out[0][:, :, 0], out[1][:, :, 0])
 
 
 def _assemble(omega, dist, e: int) -> _g.TopologyFeatures:
@@ -424,6 +451,7 @@ def topology_features_kernel(
     approx_rsqrt: bool = False,
     corner_flags: bool = True,
     rescale_every: int = 1,
+    direct: bool = False,
 ) -> _g.TopologyFeatures:
     """Same result as :func:`topology_features` through the Pallas kernel (GPU, or ``interpret``).
 
@@ -436,7 +464,8 @@ def topology_features_kernel(
     same formulas run unfused). ``approx_div``: the clearance's two divisions per segment pair by
     the hardware's approximate reciprocal (PTX, compiled float32 only; off by default until
     measured). ``approx_rsqrt``: every reciprocal square root as one ``rsqrt.approx.ftz`` (PTX, same
-    conditions). ``corner_flags``, ``rescale_every``: see :func:`_walk`. Accepts any leading batch
+    conditions). ``corner_flags``, ``rescale_every``: see :func:`_walk`. ``direct``: the kernel
+    writes the final features itself (see :func:`_grid_kernel`). Accepts any leading batch
     shape; the batch is flattened onto the kernel's vector lanes. The only work outside the kernel
     is one transpose to the batch-minor layout and the symmetric assembly of its [N, N] outputs.
     Forward only: its gradient is the XLA pass's (see features).
@@ -459,6 +488,11 @@ def topology_features_kernel(
         )
     opts = dict(interpret=interpret, block=block, num_warps=num_warps, unroll=unroll, only=only, fma=fma,
                 approx_div=approx_div, approx_rsqrt=approx_rsqrt, corner_flags=corner_flags,
-                rescale_every=rescale_every)  # fmt: skip
-    out = _assemble(*_launch(rows, mask_rows, **opts), flat_c.shape[0])
+                rescale_every=rescale_every, direct=direct)  # fmt: skip
+    e = flat_c.shape[0]
+    if direct:
+        lk, wr, cl = _launch(rows, mask_rows, **opts)
+        out = _g.TopologyFeatures(linking=lk[:e], writhe=wr[:e], clearance=cl[:e])
+    else:
+        out = _assemble(*_launch(rows, mask_rows, **opts), e)
     return jax.tree.map(lambda x: x.reshape(batch + x.shape[1:]), out)

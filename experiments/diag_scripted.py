@@ -161,6 +161,10 @@ if __name__ == "__main__":
         lm=lambda: make_env("simple", safety="monitor", coordinator="learned"),
         # the learned coordinator with conflicts going to the nearest arm (EnvConfig.learned_conflicts)
         lan=lambda: make_env("simple", safety="active", coordinator="learned", learned_conflicts="nearest"),
+        # ... to the arm that completed the task's previous process, else by index
+        lac=lambda: make_env(
+            "simple", safety="active", coordinator="learned", learned_conflicts="continuity"
+        ),
     )
     for w in which:
         env = envs[w]()

@@ -28,6 +28,7 @@ from tamarl_jax.envs.scene_config import SCENARIO_NAMES, SceneConfig, make_scene
 from tamarl_jax.envs.tasks import SCENARIO_TASKS, TaskGraph, make_task_graph
 
 COORDINATORS = ("greedy", "topology", "learned")
+LEARNED_CONFLICTS = ("index", "nearest", "continuity")
 OBSTACLE_CLIP = 4.0  # default scene.obstacle_shift in units of obstacle_jitter (|offset| > 4 std: 0.1%)
 
 
@@ -46,9 +47,11 @@ class EnvConfig:
     reach_margin: float = 0.97  # arm i may take target k only if |target - base| <= margin * reach
     coordinator: str = "greedy"  # "greedy" | "topology" | "learned" (see .coordinator)
     # Learned-assignment conflicts (several free arms choose one ready process): "index" gives it to the
-    # first in arm_priority (None: arm index), "nearest" to the arm whose tip is nearest its target.
-    # Why both (experiments/README.md): "index" traps a scripted policy on simple (3 of 4 tasks, 4 of 4
-    # with "nearest"), but its fixed pairing of arms and tasks learned faster in a short CPU run.
+    # first in arm_priority (None: arm index), "nearest" to the arm whose tip is nearest its target,
+    # "continuity" to the arm that completed the task's previous process, else as "index".
+    # Why several (experiments/README.md): "index" traps a scripted policy on simple (3 of 4 tasks, 4 of 4
+    # with "nearest"), but its fixed pairing of arms and tasks learned faster in a short CPU run;
+    # "continuity" keeps the pairing and lets the arm already at a task's target finish it.
     learned_conflicts: str = "index"
     arm_priority: tuple[int, ...] | None = None  # the "index" rule's order (None: 0..N-1)
     # ----------------------------------------------------------------- rewards (per agent, see .rewards)
@@ -237,8 +240,10 @@ def validate(cfg: EnvConfig) -> None:
             raise ValueError(f"arm_priority has {len(cfg.arm_priority)} entries but the scene {n} arms")
         if sorted(cfg.arm_priority) != list(range(n)):
             raise ValueError(f"arm_priority must be a permutation of range({n}), got {cfg.arm_priority}")
-    if cfg.learned_conflicts not in ("index", "nearest"):
-        raise ValueError(f"learned_conflicts must be 'index' or 'nearest', got {cfg.learned_conflicts!r}")
+    if cfg.learned_conflicts not in LEARNED_CONFLICTS:
+        raise ValueError(
+            f"learned_conflicts must be one of {LEARNED_CONFLICTS}, got {cfg.learned_conflicts!r}"
+        )
     if cfg.coordinator not in COORDINATORS:
         raise ValueError(f"coordinator must be one of {COORDINATORS}, got {cfg.coordinator!r}")
     for name in _COEFS:

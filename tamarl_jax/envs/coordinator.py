@@ -17,8 +17,9 @@ Coordinators return a new :class:`TaskState`; they never unassign and never touc
 - :func:`apply_learned_assignment`: a learner's per-arm choice ``choices [N]`` in [-1, T-1] (-1: none);
   choices of busy arms, of non-ready or unreachable tasks are ignored; when several arms choose one
   task, the first in a fixed ``arm_order`` gets it, or (given ``dist``) the nearest (tip distance to
-  its target). Why both (``EnvConfig.learned_conflicts``): with the arm index deciding, on ``simple``
-  arm 0 took the last process of T8 from arm 3, which had done T8's first two and held its tip at the
+  its target); with ``continuity`` the arm that completed the task's previous process comes first.
+  Why several (``EnvConfig.learned_conflicts``): with the arm index deciding, on ``simple`` arm 0
+  took the last process of T8 from arm 3, which had done T8's first two and held its tip at the
   target, and could not reach it from where it was (scripted IK policy: 3 of 4 tasks in every
   episode; 4 of 4 with the nearest arm deciding, as with the greedy coordinator); but the fixed
   pairing learned faster in a short CPU training (experiments/README.md). :func:`choice_mask` says which
@@ -53,6 +54,7 @@ class TaskState:
     progress: jnp.ndarray  # [T] int32: control steps done in the current process
     task_arm: jnp.ndarray  # [T] int32: arm working on the task's current process, -1 none
     arm_task: jnp.ndarray  # [N] int32: task the arm works on, -1 free
+    last_arm: jnp.ndarray  # [T] int32: arm that completed the task's previous process, -1 none yet
 
 
 def init_task_state(num_tasks: int, num_arms: int) -> TaskState:
@@ -61,6 +63,7 @@ def init_task_state(num_tasks: int, num_arms: int) -> TaskState:
         progress=jnp.zeros((num_tasks,), jnp.int32),
         task_arm=jnp.full((num_tasks,), -1, jnp.int32),
         arm_task=jnp.full((num_arms,), -1, jnp.int32),
+        last_arm=jnp.full((num_tasks,), -1, jnp.int32),
     )
 
 
@@ -212,23 +215,30 @@ def apply_learned_assignment(
     reachable: jnp.ndarray | None = None,
     arm_order: jnp.ndarray | None = None,
     dist: jnp.ndarray | None = None,
+    continuity: bool = False,
 ) -> TaskState:
     """Apply per-arm choices ``[N]`` int in [-1, T-1] (-1: take nothing); see the module doc.
 
     Ignored: choices of busy arms, out-of-range choices, non-ready tasks and (with ``reachable``)
     unreachable ones. Conflicts go to the arm that comes first in ``arm_order`` if given, else to the
     arm nearest to the chosen task's target by ``dist [N, T]`` (tip-target distances), else to the
-    lowest arm index; equal distances go to the lower index.
+    lowest arm index; equal distances go to the lower index. ``continuity``: before all of these,
+    the arm that completed the chosen task's previous process (``ts.last_arm``) comes first.
     """
     n, t_count = ts.arm_task.shape[0], ts.task_arm.shape[0]
     choices = jnp.asarray(choices, jnp.int32)
+    valid = (choices >= 0) & (choices < t_count)
+    cc_all = jnp.clip(choices, 0, t_count - 1)
     if arm_order is not None:
         order = jnp.asarray(arm_order, jnp.int32)
     elif dist is not None:
-        chosen = jnp.asarray(dist)[jnp.arange(n), jnp.clip(choices, 0, t_count - 1)]
-        order = jnp.argsort(jnp.where((choices >= 0) & (choices < t_count), chosen, jnp.inf), stable=True)
+        chosen = jnp.asarray(dist)[jnp.arange(n), cc_all]
+        order = jnp.argsort(jnp.where(valid, chosen, jnp.inf), stable=True)
     else:
         order = jnp.arange(n)
+    if continuity:  # a stable sort keeps the base order within both groups
+        kept = valid & (ts.last_arm[cc_all] == jnp.arange(n))
+        order = order[jnp.argsort(~kept[order], stable=True)]
     reach = jnp.ones((n, t_count), bool) if reachable is None else jnp.asarray(reachable)
 
     def body(k, carry):
@@ -277,6 +287,7 @@ def advance(ts: TaskState, tasks: TaskArrays, at_target: jnp.ndarray, steps_per_
         progress=jnp.where(completed, 0, progress),
         task_arm=jnp.where(completed, -1, arm),
         arm_task=jnp.where(arm_completed, -1, ts.arm_task),
+        last_arm=jnp.where(completed, arm, ts.last_arm),
     )
     out = Advance(
         progressing=busy & task_prog[t_of],

@@ -402,8 +402,11 @@ class MultiArmEnv:
             if cfg.learned_conflicts == "nearest":
                 seen = self._distances(prev_tips, self._targets(info))
                 ts = co.apply_learned_assignment(ts, tk, action.assign, st.reachable, None, seen)
-            else:
-                ts = co.apply_learned_assignment(ts, tk, action.assign, st.reachable, st.arm_order)
+            else:  # "index", or "continuity" (the previous process's arm first, then index)
+                ts = co.apply_learned_assignment(
+                    ts, tk, action.assign, st.reachable, st.arm_order,
+                    continuity=cfg.learned_conflicts == "continuity",
+                )  # fmt: skip
 
         # ---- commands: clip, rate limit, faults, safety
         prev = info["prev_commands"]

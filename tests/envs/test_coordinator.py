@@ -172,6 +172,19 @@ def test_learned_assignment_conflicts_and_ignored_choices(abc):
     assert np.asarray(ts.arm_task).tolist() == [0, -1, -1]
     ts = f(_state(), tasks, jnp.asarray([0, 0, -1]), None, jnp.asarray([0, 1, 2]), dist)  # fixed order wins
     assert np.asarray(ts.arm_task).tolist() == [0, -1, -1]
+    # Continuity: the arm that completed the task's previous process comes before every other order
+    # (index, fixed, nearest); without a previous arm for the chosen task the base order decides.
+    after_b = _state(process=[1, 1, 0]).replace(last_arm=jnp.asarray([0, 2, -1], jnp.int32))  # B's 2nd
+    g = jax.jit(co.apply_learned_assignment, static_argnames="continuity")
+    for order, d in ((None, None), (jnp.asarray([0, 1, 2]), None), (None, jnp.zeros((3, 3)))):
+        ts = g(after_b, tasks, jnp.asarray([1, 1, 1]), None, order, d, continuity=True)
+        assert np.asarray(ts.arm_task).tolist() == [-1, -1, 1], (order, d)
+        ts = g(after_b, tasks, jnp.asarray([1, 1, 1]), None, order, d, continuity=False)
+        assert np.asarray(ts.arm_task).tolist() == [1, -1, -1], (order, d)
+    ts = g(after_b, tasks, jnp.asarray([2, 2, -1]), None, None, None, continuity=True)  # C: no previous arm
+    assert np.asarray(ts.arm_task).tolist() == [2, -1, -1]
+    ts = g(after_b, tasks, jnp.asarray([2, 2, 1]), None, None, None, continuity=True)  # both groups at once
+    assert np.asarray(ts.arm_task).tolist() == [2, -1, 1]
 
 
 # --------------------------------------------------------------------------- progress
@@ -196,6 +209,7 @@ def test_advance_holds_completes_frees_and_readies_the_next_process(abc):
     ts = ts.replace(arm_task=ts.arm_task.at[2].set(1), task_arm=ts.task_arm.at[1].set(2))
     ts, adv = step(ts, tasks, jnp.asarray([False, False, True]), 1)
     assert bool(adv.process_completed[2]) and not adv.task_completed[2]
+    assert np.asarray(ts.last_arm).tolist() == [0, 2, -1]  # who completed each task's previous process
     assert int(ts.process[1]) == 1 and int(ts.arm_task[2]) == -1 and bool(co.ready_processes(ts, tasks)[1])
     assert int(co.remaining_steps(ts, tasks, 1)[1]) == 1 and int(co.remaining_work(ts, tasks, 1)[1]) == 1
 

@@ -516,7 +516,7 @@ def test_debug_reports_nonfinite_inside_jit(aux):
         (("simple",), dict(max_steps=0), "max_steps must be an integer >= 1"),
         (("simple",), dict(penalty_idle=-1.0), "penalty_idle must be a finite number >= 0"),
         (("simple",), dict(coordinator="random"), "coordinator must be one of"),
-        (("simple",), dict(learned_conflicts="random"), "learned_conflicts must be 'index' or 'nearest'"),
+        (("simple",), dict(learned_conflicts="random"), "learned_conflicts must be one of"),
         (("simple",), dict(safety="on"), "safety mode must be one of"),
         (("simple",), dict(fault_prob=1.5), r"fault_prob must be in \[0, 1\]"),
         (("simple",), dict(task_targets=(0, 1, 2, 2)), "repeat a target"),

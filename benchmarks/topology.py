@@ -79,30 +79,20 @@ def kernel_pass(c):
 
 
 # Named variants of the Pallas kernel for --kernel-variants (keyword arguments of
-# topology_features_kernel): its launch shape, and each half of its work alone. (The arithmetic and
-# unrolling variants measured in benchmarks/RESULTS.md were removed after they gained nothing; they
-# are in commit 0fa8742.)
+# topology_features_kernel, relative to its defaults, kernel v5): each cut of v5 undone alone, v4,
+# launch shapes, and each half of its work alone. (Arithmetic and unrolling variants measured in
+# benchmarks/RESULTS.md that gained nothing were removed; they are in commit 0fa8742.)
 KERNEL_VARIANTS = {
-    "k_v3": {},
-    "k_nofma": dict(fma=False),  # every a * b + c as FMUL + FADD (kernel v3 before fused multiply-adds)
+    "k_v4": dict(unroll=False, approx_div=False, approx_rsqrt=False, corner_flags=True),
+    "k_nofma": dict(fma=False),  # every a * b + c as FMUL + FADD (as XLA's Triton path emits it)
+    "k_exact": dict(approx_div=False, approx_rsqrt=False),  # IEEE division, libdevice rsqrt
+    "k_flags": dict(corner_flags=True),  # zero corners flagged, not only rejected through NaN
+    "k_r1": dict(rescale_every=1),  # renormalise the running product at every step
+    "k_u1": dict(unroll=False),  # a one-step loop body (copies of the carry)
+    "k_direct": dict(direct=True),  # the kernel writes the final features (no XLA assembly)
     "k_w2": dict(num_warps=2),
     "k_inner": dict(unroll="inner"),  # arm j's walk as straight-line code
     "k_b256_w4": dict(block=256, num_warps=4),  # two environments per thread (more independent work)
-    "k_b512_w4": dict(block=512, num_warps=4),  # four per thread
-    "k_inner_b256_w4": dict(unroll="inner", block=256, num_warps=4),
-    "k_u2": dict(unroll=2),  # two-step body for arm j's walk (no carry copies)
-    "k_rcp": dict(approx_div=True),  # the clearance's divisions by approximate reciprocals
-    "k_rcp_u2": dict(approx_div=True, unroll=2),
-    "k_rsq": dict(approx_rsqrt=True),  # reciprocal square roots as one MUFU instruction each
-    "k_noflag": dict(corner_flags=False),  # zero corners rejected through their NaN alone
-    "k_u2_r2": dict(unroll=2, rescale_every=2),  # renormalise the running product every second step
-    # every cut at once
-    "k_lean": dict(unroll=2, rescale_every=2, approx_div=True, approx_rsqrt=True, corner_flags=False),
-    "k_lean_flags": dict(unroll=2, rescale_every=2, approx_div=True, approx_rsqrt=True),
-    # every cut, and the kernel writing the final features (no XLA assembly and transposes)
-    "k_lean_direct": dict(
-        unroll=2, rescale_every=2, approx_div=True, approx_rsqrt=True, corner_flags=False, direct=True
-    ),
     "k_w8_b256": dict(num_warps=8, block=256),
     "k_link_only": dict(only="linking"),  # breakdown: not the full result
     "k_clear_only": dict(only="clearance"),
@@ -127,7 +117,9 @@ def kernel_parts(x, reps: int) -> list[tuple[str, float, float]]:
     v = x.shape[2]
     m = jnp.ones(x.shape[:2] + (v - 1,), bool)
     cpu = jax.default_backend() == "cpu"  # Pallas' interpreter there (slow; a check of the plumbing)
-    opts = dict(interpret=cpu, block=K.BLOCK_ENVS, num_warps=None, unroll=False, only=None, fma=not cpu)
+    gpu = not cpu  # the defaults of topology_features_kernel, resolved
+    opts = dict(interpret=cpu, block=K.BLOCK_ENVS, num_warps=None, unroll=2, only=None, fma=gpu,
+                approx_div=gpu, approx_rsqrt=gpu, corner_flags=False, rescale_every=2)  # fmt: skip
     prepared = jax.jit(lambda x: K._prepare(x, m, K.BLOCK_ENVS))(x)
     launched = jax.jit(lambda a: K._launch(*a, **opts))(prepared)
     e, n, v, _ = x.shape

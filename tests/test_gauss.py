@@ -461,13 +461,14 @@ def test_unrolled_kernel_equals_the_looped_kernel_in_the_interpreter():
     arms = jnp.asarray(np.stack([np.stack([smooth_walk(rng, 6, step=0.4) for _ in range(3)])]), jnp.float32)
     mask = jnp.ones((1, 3, 5), bool).at[:, 1, 3:].set(False)
     ref = topology_features_kernel(arms, mask, interpret=True, block=8)
-    for unroll in (True, "inner", 2):
+    for unroll in (False, True, "inner", 2):
         out = topology_features_kernel(arms, mask, interpret=True, block=8, unroll=unroll)
         for name in ("linking", "writhe", "clearance"):
             np.testing.assert_allclose(getattr(out, name), getattr(ref, name), atol=1e-6, err_msg=name)
-    # The cuts that drop work (product renormalised every second step, zero corners rejected by
-    # their NaN alone) on the same arms plus exactly degenerate ones: a vertex shared by two arms
-    # and a zero-length segment, whose corner vectors are exactly zero.
+    # The default's cuts (product renormalised every second step, zero corners rejected by their
+    # NaN alone) against the walk without them, and the kernel writing the final features, on the
+    # same arms plus exactly degenerate ones: a vertex shared by two arms and a zero-length
+    # segment, whose corner vectors are exactly zero.
     degenerate = np.asarray(arms).copy()
     degenerate[0, 1, 3] = degenerate[0, 0, 2]
     degenerate[0, 2, 2] = degenerate[0, 2, 1]
@@ -476,9 +477,9 @@ def test_unrolled_kernel_equals_the_looped_kernel_in_the_interpreter():
     ref2 = topology_features_kernel(both, both_mask, interpret=True, block=8)
     assert all(np.isfinite(x).all() for x in jax.tree.leaves(ref2))
     lean = [
-        dict(unroll=2, rescale_every=2),
-        dict(corner_flags=False),
-        dict(unroll=2, rescale_every=2, corner_flags=False),
+        dict(unroll=False, corner_flags=True),  # kernel v4's walk
+        dict(unroll=2, rescale_every=1),
+        dict(corner_flags=True),
         dict(direct=True),  # the kernel writes the final [E, ...] features itself
     ]
     for opts in lean:
@@ -488,7 +489,7 @@ def test_unrolled_kernel_equals_the_looped_kernel_in_the_interpreter():
                 getattr(out, name), getattr(ref2, name), atol=1e-6, err_msg=f"{name} {opts}"
             )
     with pytest.raises(ValueError, match="rescale_every"):
-        topology_features_kernel(arms, mask, interpret=True, block=8, rescale_every=2)
+        topology_features_kernel(arms, mask, interpret=True, block=8, unroll=False, rescale_every=2)
     # The benchmark's breakdown switch: each half alone gives its own outputs unchanged.
     link = topology_features_kernel(arms, mask, interpret=True, block=8, only="linking")
     clear = topology_features_kernel(arms, mask, interpret=True, block=8, only="clearance")

@@ -444,51 +444,53 @@ def topology_features_kernel(
     interpret: bool = False,
     block: int = BLOCK_ENVS,
     num_warps: int | None = None,
-    unroll: bool | str | int = False,
+    unroll: bool | str | int = 2,
     only: str | None = None,
     fma: bool | None = None,
-    approx_div: bool = False,
-    approx_rsqrt: bool = False,
-    corner_flags: bool = True,
-    rescale_every: int = 1,
+    approx_div: bool | None = None,
+    approx_rsqrt: bool | None = None,
+    corner_flags: bool = False,
+    rescale_every: int | None = None,
     direct: bool = False,
 ) -> _g.TopologyFeatures:
     """Same result as :func:`topology_features` through the Pallas kernel (GPU, or ``interpret``).
 
-    ``unroll``: walk the segment grid as straight-line code (Python-unrolled loops) instead of
-    loops; ``"inner"`` unrolls only the walk along arm j of an arm pair (static addresses, no
-    register rotation of the loop carry; a full unroll took minutes to compile); ``2`` gives that
-    walk a two-step loop body. ``only``: one part
-    alone, for benchmarks (see :func:`_walk`). ``fma``: fused multiply-adds through inline PTX
-    (default: on when compiled for a GPU in float32; the interpreter cannot run PTX, so there the
-    same formulas run unfused). ``approx_div``: the clearance's two divisions per segment pair by
-    the hardware's approximate reciprocal (PTX, compiled float32 only; off by default until
-    measured). ``approx_rsqrt``: every reciprocal square root as one ``rsqrt.approx.ftz`` (PTX, same
-    conditions). ``corner_flags``, ``rescale_every``: see :func:`_walk`. ``direct``: the kernel
-    writes the final features itself (see :func:`_grid_kernel`). Accepts any leading batch
-    shape; the batch is flattened onto the kernel's vector lanes. The only work outside the kernel
-    is one transpose to the batch-minor layout and the symmetric assembly of its [N, N] outputs.
-    Forward only: its gradient is the XLA pass's (see features).
+    The defaults are the fastest combination measured on an H100 (benchmarks/RESULTS.md, kernel v5);
+    the other values stay selectable for the benchmark's variants.
+
+    ``unroll``: ``2`` (default) gives the walk along arm j a two-step loop body (no copies of the
+    loop carry); ``False`` a one-step loop; ``"inner"`` that walk as straight-line code; ``True``
+    the whole grid as straight-line code (a full unroll took minutes to compile). ``only``: one part
+    alone, for benchmarks (see :func:`_walk`). ``fma``: fused multiply-adds through inline PTX;
+    ``approx_div``: the clearance's two divisions per segment pair by the hardware's approximate
+    reciprocal; ``approx_rsqrt``: every reciprocal square root as one ``rsqrt.approx.ftz``. The
+    three are PTX, so ``None`` (default) turns them on exactly when the kernel is compiled for a
+    GPU in float32; the interpreter and float64 run the same formulas in plain arithmetic.
+    ``corner_flags``, ``rescale_every`` (``None``: 2 with ``unroll=2``, else 1): see :func:`_walk`.
+    ``direct``: the kernel writes the final features itself (see :func:`_grid_kernel`). Accepts
+    any leading batch shape; the batch is flattened onto the kernel's vector lanes. Outside the
+    kernel: one transpose to the batch-minor layout (and, unless ``direct``, the symmetric assembly
+    of its [N, N] outputs). Forward only: its gradient is the XLA pass's (see features).
     """
     c = _g._as_float(centerlines)
     batch, (n, v, _) = c.shape[:-3], c.shape[-3:]
     m = _g._segment_mask(c, mask)
-    if fma is None:
-        fma = not interpret and c.dtype == jnp.float32
-    if fma and (interpret or c.dtype != jnp.float32):
-        raise ValueError("fma=True needs a compiled float32 kernel (no interpreter, no float64)")
-    flat_c, flat_m = c.reshape((-1, n, v, 3)), m.reshape((-1, n, v - 1))
-    rows, mask_rows = _prepare(flat_c, flat_m, block)
-    for name, on in (("approx_div", approx_div), ("approx_rsqrt", approx_rsqrt)):
-        if on and (interpret or c.dtype != jnp.float32):
+    ptx_ok = not interpret and c.dtype == jnp.float32
+    ptx = dict(fma=fma, approx_div=approx_div, approx_rsqrt=approx_rsqrt)
+    for name, on in ptx.items():
+        if on and not ptx_ok:
             raise ValueError(f"{name}=True needs a compiled float32 kernel (no interpreter, no float64)")
+    ptx = {name: ptx_ok if on is None else on for name, on in ptx.items()}
+    if rescale_every is None:
+        rescale_every = 2 if unroll == 2 else 1
     if rescale_every not in (1, 2) or (rescale_every == 2 and unroll != 2):
         raise ValueError(
             f"rescale_every must be 1, or 2 with unroll=2; got {rescale_every} with unroll={unroll!r}"
         )
-    opts = dict(interpret=interpret, block=block, num_warps=num_warps, unroll=unroll, only=only, fma=fma,
-                approx_div=approx_div, approx_rsqrt=approx_rsqrt, corner_flags=corner_flags,
-                rescale_every=rescale_every, direct=direct)  # fmt: skip
+    flat_c, flat_m = c.reshape((-1, n, v, 3)), m.reshape((-1, n, v - 1))
+    rows, mask_rows = _prepare(flat_c, flat_m, block)
+    opts = dict(interpret=interpret, block=block, num_warps=num_warps, unroll=unroll, only=only,
+                corner_flags=corner_flags, rescale_every=rescale_every, direct=direct, **ptx)  # fmt: skip
     e = flat_c.shape[0]
     if direct:
         lk, wr, cl = _launch(rows, mask_rows, **opts)

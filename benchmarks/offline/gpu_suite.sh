@@ -48,7 +48,7 @@ ncu) stage ncu "${T_NCU:-180}" bash -c "ncu --clock-control none -k regex:topolo
        --batches 16384 ${NCU_ARGS:---kernel} --reps 3 && ncu -i $OUT/ncu_topology.ncu-rep --page details \
        > $OUT/ncu_topology_details.txt && ncu -i $OUT/ncu_topology.ncu-rep --page source --csv \
        --print-source sass > $OUT/ncu_topology_sass.csv; tail -c 30000 $OUT/ncu_topology_details.txt" ;;
-kernels) stage kernels "${T_KER:-200}" bash -c "ncu --metrics gpu__time_duration.sum --csv python3 $B/topology.py \
+kernels) stage kernels "${T_KER:-200}" bash -c "ncu --clock-control none --metrics gpu__time_duration.sum --csv python3 $B/topology.py \
        --arms 10 --segments 12 --batches 16384 ${NCU_ARGS:---kernel} --reps 2 > $OUT/ncu_kernels.csv; \
        grep -c . $OUT/ncu_kernels.csv" ;;  # every kernel of every pass, with its GPU time
 physweep) stage physweep "${T_PHYS:-300}" python3 $B/env.py --scenarios ${PHYS_S:-simple} --batches ${ENV_B:-16384} \

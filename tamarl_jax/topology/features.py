@@ -10,9 +10,10 @@ Under ``vmap`` the kernel call folds the mapped axes into its own batch (:func:`
 so a kernel called per environment inside the env's ``vmap`` is still one launch over every
 environment.
 
-``impl="auto"`` picks the kernel on a GPU backend and XLA elsewhere: on one H100 (jax 0.11.2) the
-kernel took 1.60 ms against XLA's 3.52 ms for 10 arms x 12 segments x 16k environments, 0.52 against
-0.72 ms for 4 arms (benchmarks/RESULTS.md). It was compiled by Triton only with jax 0.11.2, the
+``impl="auto"`` picks the kernel on a GPU backend and XLA elsewhere: on one H200 (jax 0.11.2) the
+kernel path took 0.846 ms per call against XLA's 2.71 ms for 10 arms x 12 segments x 16k
+environments, 0.174 against 0.524 ms for 4 arms (calls queued back to back; kernel v5,
+benchmarks/RESULTS.md). It was compiled by Triton only with jax 0.11.2, the
 device's version; the project pins 0.10.2, whose Pallas front end the interpreter tests exercise.
 """
 

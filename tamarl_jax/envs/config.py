@@ -87,6 +87,11 @@ class EnvConfig:
     # clipped to scene.obstacle_shift (raised to at least OBSTACLE_CLIP * obstacle_jitter: mocap bodies)
     obstacle_jitter: float = 0.0
     obs_noise: float = 0.0  # std of Gaussian noise on the continuous observation entries (not the critic's)
+    # Frame of the observation's tip and target_rel blocks: "world", or "mount" (the arm's own mount
+    # frame, tip relative to its base): the same reaching motion then reads the same for every arm of a
+    # type, so a shared actor need not learn one inverse kinematics per mount (the global state's
+    # shared part stays in world)
+    obs_frame: str = "world"
     fault_prob: float = 0.0  # per arm and episode: probability of an actuator fault
     fault_gain: float = 0.5  # a faulty arm's commands are scaled by this
     # ----------------------------------------------------------------- reset cache and numerics
@@ -279,6 +284,8 @@ def validate(cfg: EnvConfig) -> None:
         raise ValueError(f"init_bend is a fraction of the bend limit, in [0, 1], got {cfg.init_bend}")
     if not math.isfinite(cfg.braid_axis_angle):
         raise ValueError(f"braid_axis_angle must be finite, got {cfg.braid_axis_angle}")
+    if cfg.obs_frame not in ("world", "mount"):
+        raise ValueError(f"obs_frame must be 'world' or 'mount', got {cfg.obs_frame!r}")
     if cfg.topology_impl not in ("auto", "xla", "kernel", "interpret"):
         raise ValueError(f"topology_impl must be auto | xla | kernel | interpret, got {cfg.topology_impl!r}")
     if not isinstance(cfg.scenario, str) or not cfg.scenario:

@@ -127,6 +127,7 @@ class MultiArmEnv:
         st = _Static()
         st.num_agents, st.num_tasks, st.braid_capacity = n, t, cfg.braid_capacity
         st.base_pos = idx.base_pos
+        st.mount_rot = idx.base_rot if cfg.obs_frame == "mount" else None  # see observations.build
         st.joint_adr, st.joint_valid = np.maximum(idx.qpos_adr, 0), idx.qpos_adr >= 0
         lim = idx.command_limit
         st.limit = lim

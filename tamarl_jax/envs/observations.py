@@ -8,13 +8,13 @@ C = 2 x most sections, T tasks, ``P = N (N - 1) / 2`` arm pairs. Units: metres, 
 Observation of agent i (:data:`OBS_BLOCKS`):
 
 ==================  =========  ============================================================
-tip                 3          tip position (world)
+tip                 3          tip position (world; EnvConfig.obs_frame="mount": from the base, mount frame)
 base                3          base position (world)
 qpos                2S         joint angles, (x, y) per link from the base, zero padding
 qvel                2S         joint velocities, same layout
 commands            C          previous applied section commands / bend limit, in [-1, 1]
 assigned            1          1 if the arm works on a process
-target_rel          3          assigned target - tip (0 if free)
+target_rel          3          assigned target - tip (0 if free; in the mount frame with obs_frame="mount")
 target_dist         1          |target_rel|
 at_target           1          1 if within tip_tolerance of the assigned target
 progress            1          fraction of the current process done
@@ -146,6 +146,10 @@ def build(st, q) -> tuple[jnp.ndarray, jnp.ndarray]:
     col = lambda x: jnp.asarray(x, f)[:, None]
     own_target = q["targets"][a_t]
     rel = jnp.where(busy[:, None], own_target - tips, 0.0)
+    tips_obs, rel_obs = tips, rel
+    if st.mount_rot is not None:  # columns of mount_rot: the mount axes in world
+        to_mount = lambda v: jnp.einsum("nji,nj->ni", st.mount_rot, v)
+        tips_obs, rel_obs = to_mount(tips - st.base_pos), to_mount(rel)
     joint = lambda v: jnp.where(st.joint_valid, v[st.joint_adr], 0.0).reshape(n, -1)
     gaps = jnp.minimum(q["gaps"], CLEARANCE_CLIP)
     per_task = lambda v: jnp.where(busy, jnp.asarray(v, f)[a_t], 0.0)
@@ -153,13 +157,13 @@ def build(st, q) -> tuple[jnp.ndarray, jnp.ndarray]:
     time = jnp.full((n, 1), q["time"], f)
     obs = jnp.concatenate(
         [
-            tips,
+            tips_obs,
             st.base_pos,
             joint(q["qpos"]),
             joint(q["qvel"]),
             q["commands"] * st.inv_limit,
             col(busy),
-            rel,
+            rel_obs,
             col(jnp.linalg.norm(rel, axis=-1)),
             col(q["at_target"]),
             col(per_task(q["progress_frac"])),

@@ -482,6 +482,35 @@ def test_reset_other_scenarios_and_coordinators(name, coordinator):
     assert env.obs_size == {"reacher": pad - 2, "nimble": pad - 4}  # 2 fewer commands; 1 link less (x 4)
 
 
+def test_mount_frame_observations_are_the_world_ones_rotated():
+    """obs_frame="mount": the tip (from the base) and target_rel blocks are the world ones in each
+    arm's mount frame, and nothing else changes (the global state's shared part stays in world)."""
+    keys = jax.random.split(jax.random.key(5), 2)
+    out = {}
+    for frame in ("world", "mount"):
+        env = make_env("simple", safety="off", num_initial_states=4, obs_frame=frame)
+        out[frame] = jax.jit(jax.vmap(env.reset), compiler_options=FAST_COMPILE)(keys)
+    sl = env.obs_layout.slices()
+    world, mount = np.asarray(out["world"].obs), np.asarray(out["mount"].obs)
+    rot, base = env.index.base_rot, env.index.base_pos  # [N, 3, 3] columns: mount axes in world
+    to_mount = lambda v: np.einsum("nji,bnj->bni", rot, v)
+    busy = np.asarray(out["world"].info["task"].arm_task) >= 0
+    assert busy.any()
+    np.testing.assert_allclose(mount[..., sl["tip"]], to_mount(world[..., sl["tip"]] - base), atol=1e-6)
+    np.testing.assert_allclose(
+        mount[..., sl["target_rel"]], to_mount(world[..., sl["target_rel"]]), atol=1e-6
+    )
+    rest = np.ones(world.shape[-1], bool)
+    rest[sl["tip"]] = rest[sl["target_rel"]] = False
+    np.testing.assert_array_equal(mount[..., rest], world[..., rest])
+    g = env.global_layout.size  # the shared global part; the agent's own observation follows it
+    gs = {k: np.asarray(v.global_state) for k, v in out.items()}
+    np.testing.assert_array_equal(gs["mount"][..., :g], gs["world"][..., :g])
+    np.testing.assert_array_equal(gs["mount"][..., g:], mount)
+    with pytest.raises(ValueError, match="obs_frame"):
+        make_env("simple", obs_frame="base")
+
+
 # --------------------------------------------------------------------------- NaN checks and errors
 def test_check_finite_raises_on_nan(main, aux):
     env, s = main["env"], main["state"]

@@ -44,7 +44,7 @@ eval: $(STAMP)
 # Two workers, each test file whole on one, heaviest first (tests/conftest.py): the suite is
 # compile-bound, and a file's compiled fixtures are then built once.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder tests
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder --durations=15 tests
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/topology.py $(ARGS)

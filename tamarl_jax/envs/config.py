@@ -56,6 +56,11 @@ class EnvConfig:
     arm_priority: tuple[int, ...] | None = None  # the "index" rule's order (None: 0..N-1)
     # ----------------------------------------------------------------- rewards (per agent, see .rewards)
     reward_progress: float = 10.0  # per metre of decrease of the tip-to-assigned-target distance
+    # Precision shaping (0 = off): reward_precision * the step's increase of exp(-d / precision_scale),
+    # d the tip-to-assigned-target distance: the linear progress term pays 0.47 for closing the last 4.7 cm
+    # to the 3 cm tolerance, which trained arms failed to close (experiments/README.md); this pays most there
+    reward_precision: float = 0.0
+    precision_scale: float = 0.03  # m
     reward_process: float = 1.0  # to the arm that completes a process
     reward_task: float = 5.0  # to the arm that completes a task's last process
     reward_success: float = 10.0  # shared, once, when every task is done
@@ -124,7 +129,7 @@ class EnvConfig:
 
 
 _COEFS = tuple(f.name for f in dataclasses.fields(EnvConfig) if f.name.startswith(("reward_", "penalty_")))
-_POSITIVE = ("tip_tolerance", "reach_margin", "fault_gain")
+_POSITIVE = ("tip_tolerance", "reach_margin", "fault_gain", "precision_scale")
 _OPTIONAL_POSITIVE = ("linking_threshold", "writhe_threshold")
 _NONNEG = ("linking_deadzone", "writhe_deadzone", "collision_margin", "penetration_tolerance",
            "target_jitter", "obstacle_jitter", "obs_noise", "init_bend")  # fmt: skip

@@ -16,6 +16,7 @@ Flags (per control step):
 Rewards of arm i (``reward_*`` added, ``penalty_*`` subtracted; coefficients in :class:`EnvConfig`):
 
     progress      reward_progress * (d_prev - d_now)   tip-to-assigned-target distance (m) this step
+    precision     reward_precision * (exp(-d_now / s) - exp(-d_prev / s)), s = precision_scale (0: off)
     process       reward_process      if the arm completed a process this step
     task          reward_task         if that process was its task's last
     linking      -penalty_linking * sum_{j != i} max(|Lk_ij| - linking_deadzone, 0)
@@ -47,7 +48,17 @@ import jax.numpy as jnp
 
 from tamarl_jax.envs.config import EnvConfig
 
-AGENT_TERMS = ("progress", "process", "task", "linking", "writhe", "collision", "idle", "intervention")
+AGENT_TERMS = (
+    "progress",
+    "precision",
+    "process",
+    "task",
+    "linking",
+    "writhe",
+    "collision",
+    "idle",
+    "intervention",
+)
 SHARED_TERMS = ("success", "braid")
 STEP_METRICS = ("entangled", "collisions", "interventions", "idle", "nonfinite")
 EPISODE_METRICS = ("steps", "entangled_steps", "collision_arm_steps", "intervention_arm_steps",
@@ -98,6 +109,7 @@ def compute_rewards(
     *,
     progress_delta,
     process_completed,
+    precision_delta=None,
     task_completed,
     success_now,
     linking,
@@ -110,6 +122,7 @@ def compute_rewards(
     """Per-agent rewards [N], team reward (scalar) and every term ({name: [N] or scalar}).
 
     Inputs per arm [N] unless noted: ``progress_delta`` (m, d_prev - d_now, 0 for free arms),
+    ``precision_delta`` (exp(-d_now / s) - exp(-d_prev / s), 0 for free arms; None: 0),
     ``process_completed``, ``task_completed``, ``collided``, ``idle``, ``intervened`` (bool);
     ``success_now`` (scalar bool: the episode's last task completed this step); ``linking [N, N]``,
     ``writhe [N]``; ``braid_growth`` (scalar, letters the reduced word grew, negative allowed: only
@@ -120,6 +133,8 @@ def compute_rewards(
     lk_excess = jnp.maximum(jnp.abs(linking) - cfg.linking_deadzone, 0.0)
     terms = {
         "progress": cfg.reward_progress * progress_delta.astype(f),
+        "precision": cfg.reward_precision
+        * (jnp.zeros_like(progress_delta, f) if precision_delta is None else precision_delta.astype(f)),
         "process": cfg.reward_process * process_completed.astype(f),
         "task": cfg.reward_task * task_completed.astype(f),
         "linking": -cfg.penalty_linking * jnp.sum(jnp.where(_offdiag(n), lk_excess, 0.0), axis=1),

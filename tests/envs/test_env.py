@@ -388,6 +388,31 @@ def test_rewards_sum_to_team_reward_and_metrics_accumulate(main):
     assert (m["entangled"] <= 1).all() and (m["collisions"] <= 4).all()
 
 
+def test_precision_shaping_pays_most_near_the_target():
+    """reward_precision: the increase of exp(-d / precision_scale), so closing the last centimetres
+    pays more than the same distance far away; 0 (default) adds exactly nothing."""
+    from tamarl_jax.envs.rewards import compute_rewards
+
+    cfg = make_env_config("simple", reward_precision=2.0, precision_scale=0.03)
+    n = 4
+    d_prev, d_now = np.array([0.30, 0.077, 0.05, 0.04]), np.array([0.253, 0.03, 0.05, 0.04])
+    busy = np.array([True, True, True, False])
+    prec = np.where(busy, np.exp(-d_now / 0.03) - np.exp(-d_prev / 0.03), 0.0)
+    zeros, no = jnp.zeros(n), jnp.zeros(n, bool)
+    kw = dict(progress_delta=jnp.asarray(np.where(busy, d_prev - d_now, 0.0), jnp.float32),
+              process_completed=no, task_completed=no, success_now=False, linking=jnp.zeros((n, n)),
+              writhe=zeros, braid_growth=0, collided=no, idle=no, intervened=no)  # fmt: skip
+    _, _, terms = compute_rewards(cfg, precision_delta=jnp.asarray(prec, jnp.float32), **kw)
+    np.testing.assert_allclose(terms["precision"], 2.0 * prec, rtol=1e-6)
+    assert terms["precision"][1] > 10 * terms["precision"][0] > 0  # the same 4.7 cm, near vs far
+    assert float(terms["precision"][3]) == 0.0
+    off = make_env_config("simple")
+    _, _, terms = compute_rewards(off, precision_delta=jnp.asarray(prec, jnp.float32), **kw)
+    assert not np.asarray(terms["precision"]).any()
+    with pytest.raises(ValueError, match="precision_scale"):
+        make_env_config("simple", precision_scale=0.0)
+
+
 # --------------------------------------------------------------------------- safety modes
 def test_monitor_counts_would_be_interventions_without_changing_commands(main):
     env, tr = main["env"], main["traj"]

@@ -3,8 +3,9 @@
 ``impl="xla"`` runs :func:`gauss.topology_features_xla`. ``impl="kernel"`` runs the Pallas GPU
 kernel (:mod:`tamarl_jax.topology.kernel`) for the forward pass, with the XLA pass's gradient
 through a ``custom_vjp`` so that it stays differentiable. Both give the same numbers up to float
-rounding (tested through Pallas' CPU interpreter here, and on an H100: max difference 1.2e-7 in
-linking, 3e-8 in writhe, 0 in clearance over 1000 ten-arm scenes).
+rounding (tested through Pallas' CPU interpreter here; on an H100 and an H200, kernel v5: max
+difference 2.2e-6 over all outputs of 16k random ten-arm scenes, 1.0e-5 on degenerate and
+helically wound ones, where linking reaches 2.7; ``benchmarks/topology.py --hard-cases``).
 
 Under ``vmap`` the kernel call folds the mapped axes into its own batch (:func:`_lane_batched`),
 so a kernel called per environment inside the env's ``vmap`` is still one launch over every

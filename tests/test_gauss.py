@@ -461,7 +461,7 @@ def test_unrolled_kernel_equals_the_looped_kernel_in_the_interpreter():
     arms = jnp.asarray(np.stack([np.stack([smooth_walk(rng, 6, step=0.4) for _ in range(3)])]), jnp.float32)
     mask = jnp.ones((1, 3, 5), bool).at[:, 1, 3:].set(False)
     ref = topology_features_kernel(arms, mask, interpret=True, block=8)
-    for unroll in (False, True, "inner", 2):
+    for unroll in (True, "inner"):  # 2 is the default (ref); False: the v4 walk below
         out = topology_features_kernel(arms, mask, interpret=True, block=8, unroll=unroll)
         for name in ("linking", "writhe", "clearance"):
             np.testing.assert_allclose(getattr(out, name), getattr(ref, name), atol=1e-6, err_msg=name)

@@ -87,7 +87,7 @@ KERNEL_VARIANTS = {
     "k_nofma": dict(fma=False),  # every a * b + c as FMUL + FADD (as XLA's Triton path emits it)
     "k_exact": dict(approx_div=False, approx_rsqrt=False),  # IEEE division, libdevice rsqrt
     "k_flags": dict(corner_flags=True),  # zero corners flagged, not only rejected through NaN
-    "k_r1": dict(rescale_every=1),  # renormalise the running product at every step
+    "k_r2": dict(rescale_every=2),  # renormalise the running product every second step
     "k_u1": dict(unroll=False),  # a one-step loop body (copies of the carry)
     "k_direct": dict(direct=True),  # the kernel writes the final features (no XLA assembly)
     "k_w2": dict(num_warps=2),
@@ -119,7 +119,7 @@ def kernel_parts(x, reps: int) -> list[tuple[str, float, float]]:
     cpu = jax.default_backend() == "cpu"  # Pallas' interpreter there (slow; a check of the plumbing)
     gpu = not cpu  # the defaults of topology_features_kernel, resolved
     opts = dict(interpret=cpu, block=K.BLOCK_ENVS, num_warps=None, unroll=2, only=None, fma=gpu,
-                approx_div=gpu, approx_rsqrt=gpu, corner_flags=False, rescale_every=2)  # fmt: skip
+                approx_div=gpu, approx_rsqrt=gpu, corner_flags=False, rescale_every=1)  # fmt: skip
     prepared = jax.jit(lambda x: K._prepare(x, m, K.BLOCK_ENVS))(x)
     launched = jax.jit(lambda a: K._launch(*a, **opts))(prepared)
     e, n, v, _ = x.shape

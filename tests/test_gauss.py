@@ -465,10 +465,10 @@ def test_unrolled_kernel_equals_the_looped_kernel_in_the_interpreter():
         out = topology_features_kernel(arms, mask, interpret=True, block=8, unroll=unroll)
         for name in ("linking", "writhe", "clearance"):
             np.testing.assert_allclose(getattr(out, name), getattr(ref, name), atol=1e-6, err_msg=name)
-    # The default's cuts (product renormalised every second step, zero corners rejected by their
-    # NaN alone) against the walk without them, and the kernel writing the final features, on the
-    # same arms plus exactly degenerate ones: a vertex shared by two arms and a zero-length
-    # segment, whose corner vectors are exactly zero.
+    # The default's cuts (two-step walk, zero corners rejected by their NaN alone) against the walk
+    # without them, the product renormalised every second step, and the kernel writing the final
+    # features, on the same arms plus exactly degenerate ones: a vertex shared by two arms and a
+    # zero-length segment, whose corner vectors are exactly zero.
     degenerate = np.asarray(arms).copy()
     degenerate[0, 1, 3] = degenerate[0, 0, 2]
     degenerate[0, 2, 2] = degenerate[0, 2, 1]
@@ -478,7 +478,7 @@ def test_unrolled_kernel_equals_the_looped_kernel_in_the_interpreter():
     assert all(np.isfinite(x).all() for x in jax.tree.leaves(ref2))
     lean = [
         dict(unroll=False, corner_flags=True),  # kernel v4's walk
-        dict(unroll=2, rescale_every=1),
+        dict(rescale_every=2),
         dict(corner_flags=True),
         dict(direct=True),  # the kernel writes the final [E, ...] features itself
     ]

@@ -220,9 +220,10 @@ def _walk(
     the benchmark's breakdown of the kernel's time. ``corner_flags=False`` drops the four
     zero-corner flags from a quadrilateral's validity: a zero corner's NaN components make its
     factor NaN, which the factor's own magnitude test (a comparison, false for NaN) rejects anyway.
-    ``rescale_every=2`` (with ``unroll=2``) renormalises the running product every second step:
-    a factor's squared magnitude lies in (tiny, 17^2], so two unnormalised steps stay finite and
-    normal in float32.
+    ``rescale_every=2`` (with ``unroll=2``) renormalises the running product every second step: a
+    factor's squared magnitude lies in (tiny, 17^2], so two steps cannot overflow, but two factors
+    both near that floor (|z| ~ 3e-10) would underflow the product's squared magnitude; it measured
+    no faster (benchmarks/RESULTS.md), so the default renormalises at every step.
     """
     dtype = a_ref.dtype
     inf = jnp.asarray(jnp.inf, dtype)
@@ -450,7 +451,7 @@ def topology_features_kernel(
     approx_div: bool | None = None,
     approx_rsqrt: bool | None = None,
     corner_flags: bool = False,
-    rescale_every: int | None = None,
+    rescale_every: int = 1,
     direct: bool = False,
 ) -> _g.TopologyFeatures:
     """Same result as :func:`topology_features` through the Pallas kernel (GPU, or ``interpret``).
@@ -466,7 +467,7 @@ def topology_features_kernel(
     reciprocal; ``approx_rsqrt``: every reciprocal square root as one ``rsqrt.approx.ftz``. The
     three are PTX, so ``None`` (default) turns them on exactly when the kernel is compiled for a
     GPU in float32; the interpreter and float64 run the same formulas in plain arithmetic.
-    ``corner_flags``, ``rescale_every`` (``None``: 2 with ``unroll=2``, else 1): see :func:`_walk`.
+    ``corner_flags``, ``rescale_every``: see :func:`_walk`.
     ``direct``: the kernel writes the final features itself (see :func:`_grid_kernel`). Accepts
     any leading batch shape; the batch is flattened onto the kernel's vector lanes. Outside the
     kernel: one transpose to the batch-minor layout (and, unless ``direct``, the symmetric assembly
@@ -481,8 +482,6 @@ def topology_features_kernel(
         if on and not ptx_ok:
             raise ValueError(f"{name}=True needs a compiled float32 kernel (no interpreter, no float64)")
     ptx = {name: ptx_ok if on is None else on for name, on in ptx.items()}
-    if rescale_every is None:
-        rescale_every = 2 if unroll == 2 else 1
     if rescale_every not in (1, 2) or (rescale_every == 2 and unroll != 2):
         raise ValueError(
             f"rescale_every must be 1, or 2 with unroll=2; got {rescale_every} with unroll={unroll!r}"

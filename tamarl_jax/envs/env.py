@@ -469,7 +469,9 @@ class MultiArmEnv:
         reward, team, terms = compute_rewards(
             cfg,
             progress_delta=jnp.where(busy, d_prev - d_now, 0.0),
-            precision_delta=jnp.where(
+            precision_delta=None  # off (the default): nothing computed
+            if cfg.reward_precision == 0
+            else jnp.where(
                 busy, jnp.exp(-d_now / cfg.precision_scale) - jnp.exp(-d_prev / cfg.precision_scale), 0.0
             ),
             process_completed=adv.process_completed,

@@ -65,19 +65,24 @@ def _fma_plain(a, b, c):
     return a * b + c
 
 
-def _rcp_ptx(x):
-    """1 / x by the hardware's approximate reciprocal (PTX ``rcp.approx.ftz.f32``, one MUFU
-    instruction, relative error under 2^-22) instead of IEEE division (about 8 instructions)."""
+def _unary_ptx(instruction: str, x):
+    """One single-operand float32 PTX instruction on x (``instruction $0, $1;``)."""
     from jax.experimental.pallas import triton as pl_triton
 
     (out,) = pl_triton.elementwise_inline_asm(
-        "rcp.approx.ftz.f32 $0, $1;",
+        f"{instruction} $0, $1;",
         args=[x],
         constraints="=f,f",
         pack=1,
         result_shape_dtypes=[jax.ShapeDtypeStruct(x.shape, x.dtype)],
     )
     return out
+
+
+def _rcp_ptx(x):
+    """1 / x by the hardware's approximate reciprocal (PTX ``rcp.approx.ftz.f32``, one MUFU
+    instruction, relative error under 2^-22) instead of IEEE division (about 8 instructions)."""
+    return _unary_ptx("rcp.approx.ftz.f32", x)
 
 
 def _rsqrt_ptx(x):
@@ -85,16 +90,7 @@ def _rsqrt_ptx(x):
     2^-22.9); ``lax.rsqrt`` goes through libdevice, which adds the denormal handling around it. A
     denormal or zero input gives +inf, so a zero vector still yields NaN components (see
     :meth:`_Ops.unit`)."""
-    from jax.experimental.pallas import triton as pl_triton
-
-    (out,) = pl_triton.elementwise_inline_asm(
-        "rsqrt.approx.ftz.f32 $0, $1;",
-        args=[x],
-        constraints="=f,f",
-        pack=1,
-        result_shape_dtypes=[jax.ShapeDtypeStruct(x.shape, x.dtype)],
-    )
-    return out
+    return _unary_ptx("rsqrt.approx.ftz.f32", x)
 
 
 def _div_ptx(num, den):

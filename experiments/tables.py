@@ -45,7 +45,9 @@ from tamarl_jax.train.run_dir import atomic_open, write_json_atomic
 from tamarl_jax.train.trainer import train_run
 
 COLUMNS = (("ent_pct", "Ent.(%)"), ("safint_pct", "Saf.Int.(%)"), ("succ_pct", "Succ.(%)"),
-           ("idle_pct", "Idle(%)"), ("return", "return"))  # fmt: skip
+           ("idle_pct", "Idle(%)"), ("return", "return"),
+           ("max_lk_mean", "max pair |Lk| (mean)"), ("braid_mean", "braid length (mean)"))  # fmt: skip
+DECIMALS = {"max_lk_mean": 3, "braid_mean": 2}  # graded entanglement needs more than one decimal
 TA_ALGOS = ("ta_mappo", "ta_masac", "ta_maddpg")
 ABLATION = {  # row -> extra CLI arguments of the TA learner's run
     "full": [],
@@ -78,7 +80,8 @@ def markdown(results: list[dict]) -> str:
     lines = [head, "|" + " --- |" * (len(COLUMNS) + 4)]
     for r in results:
         m = r["summary"]["metrics"]
-        cells = [f"{m[k]['mean']:.1f} +- {m[k]['std']:.1f}" for k, _ in COLUMNS]
+        dec = {k: DECIMALS.get(k, 1) for k, _ in COLUMNS}
+        cells = [f"{m[k]['mean']:.{dec[k]}f} +- {m[k]['std']:.{dec[k]}f}" for k, _ in COLUMNS]
         lines.append(f"| {r['scenario']} | {r['row']} | " + " | ".join(cells)
                      + f" | {r['summary']['env_steps_per_seed']} | {r['summary']['seeds']} |")  # fmt: skip
     return "\n".join(lines)

@@ -70,6 +70,7 @@ from tamarl_jax.envs.rewards import (
     collisions,
     compute_rewards,
     entanglement,
+    max_pair_linking,
     update_metrics,
 )
 from tamarl_jax.envs.safety import safety_filter
@@ -526,6 +527,7 @@ class MultiArmEnv:
             team=team,
             braid_length=word.length,
             nonfinite=nonfinite,
+            max_linking=max_pair_linking(topo.linking),
         )
         if cfg.debug:
             jax.debug.callback(report_nonfinite, nonfinite, step_no)

@@ -39,7 +39,11 @@ collision), ``interventions`` (arms the safety layer would replace: counted in m
 ``idle_arm_steps``, ``idle_assigned_arm_steps``, ``pending_arm_steps`` (arm-steps while some process
 is pending), ``non_generic_steps`` (braid projection degenerate), ``processes_completed``,
 ``tasks_completed``, ``success`` (1 once all tasks are done), ``makespan`` (control steps to the
-last completion, 0 until then), ``episode_return`` (team), and ``braid_length`` (current).
+last completion, 0 until then), ``episode_return`` (team), ``braid_length`` (current), and two graded
+measures of entanglement beside the thresholded flag: ``max_linking_sum`` (the step's largest pair
+|Lk|, summed over the episode's steps) and ``braid_length_sum`` (the reduced word's length, summed
+likewise). Divided by ``steps`` they give an episode's mean; they tell policies apart where the
+flag's bounds are never reached (``simple``: experiments/README.md).
 """
 
 from __future__ import annotations
@@ -64,7 +68,7 @@ STEP_METRICS = ("entangled", "collisions", "interventions", "idle", "nonfinite")
 EPISODE_METRICS = ("steps", "entangled_steps", "collision_arm_steps", "intervention_arm_steps",
                    "idle_arm_steps", "idle_assigned_arm_steps", "pending_arm_steps", "non_generic_steps",
                    "processes_completed", "tasks_completed", "success", "makespan", "episode_return",
-                   "braid_length")  # fmt: skip
+                   "braid_length", "max_linking_sum", "braid_length_sum")  # fmt: skip
 METRICS = STEP_METRICS + EPISODE_METRICS  # definitions: docs/environment.md and the env module doc
 
 
@@ -75,6 +79,12 @@ def _offdiag(n: int) -> jnp.ndarray:
 def surface_gaps(clearance: jnp.ndarray, link_radius: jnp.ndarray) -> jnp.ndarray:
     """[N, N] surface clearance from centerline clearance (diagonal: self-clearance minus two radii)."""
     return clearance - link_radius[:, None] - link_radius[None, :]
+
+
+def max_pair_linking(linking) -> jnp.ndarray:
+    """Scalar: the largest |Lk| over distinct arm pairs (the graded measure behind the pair criterion)."""
+    n = linking.shape[-1]
+    return jnp.max(jnp.where(_offdiag(n), jnp.abs(linking), 0.0))
 
 
 def entanglement(cfg: EnvConfig, linking, writhe, braid_length) -> jnp.ndarray:
@@ -155,13 +165,14 @@ def compute_rewards(
 
 
 def update_metrics(acc, *, entangled, collided, would, idle, busy, pending, non_generic, adv, done, step_no,
-                   team, braid_length, nonfinite) -> dict:  # fmt: skip
+                   team, braid_length, nonfinite, max_linking) -> dict:  # fmt: skip
     """This step's metrics (float32 scalars) from the episode accumulators ``acc`` and the step's flags.
 
     Per arm [N]: ``collided``, ``would`` (would-be interventions), ``idle``, ``busy``; scalars:
     ``entangled``, ``pending`` (some process pending at the step's start), ``non_generic``, ``done``,
     ``step_no`` (steps into the episode after this one), ``team`` (team reward), ``braid_length``,
-    ``nonfinite``; ``adv``: the step's :class:`~.coordinator.Advance`.
+    ``nonfinite``, ``max_linking`` (the largest off-diagonal |Lk|); ``adv``: the step's
+    :class:`~.coordinator.Advance`.
     """
     f = lambda x: jnp.asarray(x, jnp.float32)
     n = collided.shape[0]
@@ -179,6 +190,8 @@ def update_metrics(acc, *, entangled, collided, would, idle, busy, pending, non_
         processes_completed=f(jnp.sum(adv.process_completed)),
         tasks_completed=f(jnp.sum(adv.task_completed)),
         episode_return=f(team),
+        max_linking_sum=f(max_linking),
+        braid_length_sum=f(braid_length),
     )
     out = {**per_step, **{k: acc[k] + v for k, v in added.items()}}
     out["success"] = f(done)
@@ -196,6 +209,7 @@ __all__ = [
     "collisions",
     "compute_rewards",
     "entanglement",
+    "max_pair_linking",
     "surface_gaps",
     "update_metrics",
 ]

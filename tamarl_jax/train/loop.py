@@ -47,6 +47,8 @@ EPISODE_KEYS = (
     "success",
     "makespan",
     "episode_return",
+    "max_linking_sum",
+    "braid_length_sum",
 )
 
 
@@ -85,6 +87,9 @@ def study_metrics(sums: dict, num_agents: int) -> dict:
             "episode_steps": s["steps"] / ep,
             "tasks_completed": s["tasks_completed"] / ep,
             "makespan": s["success_makespan"] / s["success"],
+            # graded entanglement, per step: the largest pair |Lk| and the reduced braid length
+            "max_lk_mean": s["max_linking_sum"] / s["steps"],
+            "braid_mean": s["braid_length_sum"] / s["steps"],
         }
 
 

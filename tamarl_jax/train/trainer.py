@@ -40,6 +40,8 @@ SUMMARY_KEYS = (
     "return",
     "makespan",
     "tasks_completed",
+    "max_lk_mean",
+    "braid_mean",
 )
 SUM_KEYS = (*EPISODE_KEYS, "episodes", "success_makespan")
 

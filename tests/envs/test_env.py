@@ -386,6 +386,16 @@ def test_rewards_sum_to_team_reward_and_metrics_accumulate(main):
     )
     assert (m["idle_arm_steps"] <= m["pending_arm_steps"]).all()
     assert (m["entangled"] <= 1).all() and (m["collisions"] <= 4).all()
+    # graded entanglement: running sums of the largest off-diagonal |Lk| and of the braid length
+    lk = np.abs(tr["linking"][:, random_envs])
+    off = ~np.eye(lk.shape[-1], dtype=bool)
+    max_lk = np.where(off, lk, 0.0).max(axis=(-2, -1))
+    assert max_lk[-1].max() > 0  # random arms do link a little: the check below is not of zeros
+    sums = m["max_linking_sum"][:, random_envs]
+    np.testing.assert_allclose(sums, np.cumsum(max_lk, 0), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(
+        m["braid_length_sum"][:, random_envs], np.cumsum(tr["word_length"][:, random_envs], 0)
+    )
 
 
 def test_precision_shaping_pays_most_near_the_target():

@@ -185,3 +185,30 @@ def test_ablation_rows_switch_off_one_component_each():
             f"{t} without hierarchical control": (ta, "active", True, True, False),
             f"base {b.upper()}": (b, "monitor", False, False, False),
         }, ta
+
+
+def test_curve_comparison_reads_each_run_at_or_before_the_step(tmp_path):
+    """experiments/compare_curves.py: the last record at or before each step, mean +- std over seeds,
+    NaN seeds skipped, '-' where a run had not reached the step; evaluation records are not curves."""
+    import json
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "experiments"))
+    from compare_curves import main
+
+    a, b = tmp_path / "a", tmp_path / "b.jsonl"
+    a.mkdir()
+    rows_a = [{"step": 100, "train/ent_pct": [1.0, 3.0]}, {"step": 200, "train/ent_pct": [2.0, None]},
+              {"step": 200, "eval/ent_pct": [9.0, 9.0]}]  # fmt: skip
+    (a / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows_a) + "\n")
+    b.write_text(json.dumps({"step": 150, "train/ent_pct": [5.0, 5.0, 8.0]}) + "\n")
+    out = main([f"A={a}", f"B={b}", "--keys", "train/ent_pct", "--steps", "120", "250", "90", "--digits=2"])
+    lines = out.splitlines()[2:]
+    assert lines[0] == "| 120 (at 100) | A | 2.00 +- 1.00 |"
+    assert lines[1] == "| 120 (at -) | B | - |"
+    assert lines[2] == "| 250 (at 200) | A | 2.00 +- 0.00 |"  # the NaN seed is skipped
+    assert lines[3] == "| 250 (at 150) | B | 6.00 +- 1.41 |"
+    assert lines[4] == "| 90 (at -) | A | - |"
+    with pytest.raises(SystemExit, match="label=path"):
+        main([str(a)])

@@ -54,6 +54,11 @@ class EnvConfig:
     # "continuity" keeps the pairing and lets the arm already at a task's target finish it.
     learned_conflicts: str = "index"
     arm_priority: tuple[int, ...] | None = None  # the "index" rule's order (None: 0..N-1)
+    # Stall release (0 = off, the default): an assigned arm whose process has not advanced for this many
+    # control steps in a row is freed, its process ready again (progress kept), and it may not retake
+    # that task for as many steps (.coordinator.release_stalled). Travel to the target counts as a stall,
+    # so the limit must exceed the time an arm needs to get there.
+    stall_release_steps: int = 0
     # ----------------------------------------------------------------- rewards (per agent, see .rewards)
     reward_progress: float = 10.0  # per metre of decrease of the tip-to-assigned-target distance
     # Precision shaping (0 = off): reward_precision * the step's increase of exp(-d / precision_scale),
@@ -134,7 +139,7 @@ _OPTIONAL_POSITIVE = ("linking_threshold", "writhe_threshold")
 _NONNEG = ("linking_deadzone", "writhe_deadzone", "collision_margin", "penetration_tolerance",
            "target_jitter", "obstacle_jitter", "obs_noise", "init_bend")  # fmt: skip
 _POS_INT = ("steps_per_time_unit", "max_steps", "braid_capacity", "num_initial_states")
-_NONNEG_INT = ("init_settle_steps", "seed")
+_NONNEG_INT = ("init_settle_steps", "seed", "stall_release_steps")
 _BOOL = ("penalize_monitor_interventions", "refresh_kinematics", "debug")
 _FIELDS = tuple(f.name for f in dataclasses.fields(EnvConfig))
 

@@ -6,7 +6,13 @@ the arm working on it (``task_arm``, -1 none); per arm the task it works on (``a
 
 - A process is **ready** when its task is not done, every predecessor task is done and it has no arm.
 - An arm is **free** when ``arm_task == -1``. Once assigned, an arm stays with its process until the
-  process completes (:func:`advance`); it then becomes free and the task's next process ready.
+  process completes (:func:`advance`); it then becomes free and the task's next process ready. With
+  a stall limit (``EnvConfig.stall_release_steps``), :func:`release_stalled` also frees an arm whose
+  process has not advanced for that many steps in a row: the process is ready again, its progress
+  kept, and the released arm may not take that task again for as many steps (:func:`allowed_pairs`),
+  so another arm can. Why: a learned coordinator's assignment of a process the arm cannot yet hold
+  otherwise blocks that task, and every task after it in the DAG, for the rest of the episode
+  (experiments/README.md).
 - A **decision point** is a state with some free arm that can reach some ready process.
 
 Coordinators return a new :class:`TaskState`; they never unassign and never touch a busy arm:
@@ -55,6 +61,9 @@ class TaskState:
     task_arm: jnp.ndarray  # [T] int32: arm working on the task's current process, -1 none
     arm_task: jnp.ndarray  # [N] int32: task the arm works on, -1 free
     last_arm: jnp.ndarray  # [T] int32: arm that completed the task's previous process, -1 none yet
+    stalled: jnp.ndarray  # [N] int32: steps in a row the arm's process has not advanced (0 when free)
+    barred: jnp.ndarray  # [N] int32: task the arm was released from and may not retake yet, -1 none
+    barred_left: jnp.ndarray  # [N] int32: steps the bar still lasts
 
 
 def init_task_state(num_tasks: int, num_arms: int) -> TaskState:
@@ -64,6 +73,9 @@ def init_task_state(num_tasks: int, num_arms: int) -> TaskState:
         task_arm=jnp.full((num_tasks,), -1, jnp.int32),
         arm_task=jnp.full((num_arms,), -1, jnp.int32),
         last_arm=jnp.full((num_tasks,), -1, jnp.int32),
+        stalled=jnp.zeros((num_arms,), jnp.int32),
+        barred=jnp.full((num_arms,), -1, jnp.int32),
+        barred_left=jnp.zeros((num_arms,), jnp.int32),
     )
 
 
@@ -282,15 +294,17 @@ def advance(ts: TaskState, tasks: TaskArrays, at_target: jnp.ndarray, steps_per_
     t_of = jnp.maximum(ts.arm_task, 0)
     busy = ts.arm_task >= 0
     arm_completed = busy & completed[t_of]
-    new = TaskState(
+    arm_prog = busy & task_prog[t_of]
+    new = ts.replace(
         process=process,
         progress=jnp.where(completed, 0, progress),
         task_arm=jnp.where(completed, -1, arm),
         arm_task=jnp.where(arm_completed, -1, ts.arm_task),
         last_arm=jnp.where(completed, arm, ts.last_arm),
+        stalled=jnp.where(busy & ~arm_prog & ~arm_completed, ts.stalled + 1, 0).astype(jnp.int32),
     )
     out = Advance(
-        progressing=busy & task_prog[t_of],
+        progressing=arm_prog,
         process_completed=arm_completed,
         task_completed=busy & finished[t_of],
         task_progressing=task_prog,
@@ -298,10 +312,40 @@ def advance(ts: TaskState, tasks: TaskArrays, at_target: jnp.ndarray, steps_per_
     return new, out
 
 
+def release_stalled(ts: TaskState, limit: int) -> tuple[TaskState, jnp.ndarray]:
+    """Free every arm whose process has not advanced for ``limit`` steps in a row (module doc).
+
+    Returns the new state and ``released [N]`` bool. The released process keeps its progress and is
+    ready again; the arm is barred from that task for ``limit`` steps. Older bars count down by one.
+    """
+    busy = ts.arm_task >= 0
+    released = busy & (ts.stalled >= limit)
+    t_of = jnp.maximum(ts.arm_task, 0)
+    t_count = ts.task_arm.shape[0]
+    task_released = jnp.zeros((t_count,), bool).at[t_of].max(released)
+    left = jnp.maximum(ts.barred_left - 1, 0)
+    new = ts.replace(
+        arm_task=jnp.where(released, -1, ts.arm_task),
+        task_arm=jnp.where(task_released, -1, ts.task_arm),
+        stalled=jnp.where(released, 0, ts.stalled),
+        barred=jnp.where(released, ts.arm_task, jnp.where(left > 0, ts.barred, -1)),
+        barred_left=jnp.where(released, limit, left).astype(jnp.int32),
+    )
+    return new, released
+
+
+def allowed_pairs(ts: TaskState, reachable: jnp.ndarray) -> jnp.ndarray:
+    """[N, T] bool: ``reachable`` without the (arm, task) pairs barred after a release."""
+    t_count = ts.task_arm.shape[0]
+    bar = (ts.barred[:, None] == jnp.arange(t_count)[None, :]) & (ts.barred_left[:, None] > 0)
+    return jnp.asarray(reachable) & ~bar
+
+
 __all__ = [
     "Advance",
     "TaskState",
     "advance",
+    "allowed_pairs",
     "apply_learned_assignment",
     "decision_point",
     "free_arms",
@@ -309,6 +353,7 @@ __all__ = [
     "init_task_state",
     "order_feasible",
     "ready_processes",
+    "release_stalled",
     "remaining_steps",
     "remaining_work",
     "ring_neighbours",

@@ -254,16 +254,23 @@ class MultiArmEnv:
     def _distances(self, tips, targets):
         return jnp.linalg.norm(tips[:, None, :] - targets[None, :, :], axis=-1)
 
+    def _allowed(self, ts):
+        """[N, T] bool: the (arm, task) pairs an assignment may make now (reach, minus release bars)."""
+        if self.cfg.stall_release_steps == 0:
+            return self._st.reachable
+        return co.allowed_pairs(ts, self._st.reachable)
+
     def _coordinate(self, ts, tips, targets):
         st, kind = self._st, self.cfg.coordinator
         dist = self._distances(tips, targets)
+        allowed = self._allowed(ts)
         if kind == "greedy":
-            return co.greedy_assign(ts, self.task_arrays, dist, st.reachable)
+            return co.greedy_assign(ts, self.task_arrays, dist, allowed)
         if kind == "topology":
             tip_az = jnp.arctan2(tips[:, 1], tips[:, 0])
             target_az = jnp.arctan2(targets[:, 1], targets[:, 0])
             return co.topology_assign(
-                ts, self.task_arrays, dist, st.reachable, tip_az, target_az, st.prev, st.next
+                ts, self.task_arrays, dist, allowed, tip_az, target_az, st.prev, st.next
             )
         return ts  # learned: assignments come with the actions
 
@@ -294,6 +301,7 @@ class MultiArmEnv:
             targets=targets,
             dist=dist,
             at_target=(ts.arm_task >= 0) & (own < cfg.tip_tolerance),
+            allowed=self._allowed(ts),
             linking=topo.linking,
             writhe=topo.writhe,
             gaps=topo.clearance - st.link_radius[:, None] - st.link_radius[None, :],
@@ -349,12 +357,14 @@ class MultiArmEnv:
             suppressed=jnp.zeros((st.num_agents,), bool),
             waiting=jnp.zeros((st.num_agents,), bool),
             decision_point=jnp.zeros((), bool),
+            released=jnp.zeros((st.num_agents,), bool),
             reward_terms={k: jnp.zeros((st.num_agents,), jnp.float32) for k in AGENT_TERMS}
             | {k: jnp.zeros((), jnp.float32) for k in SHARED_TERMS},
         )
         tips = tip_positions(data, self.index)
         info["task"] = self._coordinate(info["task"], tips, self._targets(info))
-        info["decision_point"] = co.decision_point(info["task"], self.task_arrays, st.reachable)
+        ts = info["task"]
+        info["decision_point"] = co.decision_point(ts, self.task_arrays, self._allowed(ts))
         obs, gs = self._observe(data, info, k_obs)
         info["final_obs"], info["final_global_state"] = obs, gs
         zero = jnp.zeros((), jnp.float32)
@@ -403,10 +413,10 @@ class MultiArmEnv:
         if cfg.coordinator == "learned":  # conflicts: EnvConfig.learned_conflicts
             if cfg.learned_conflicts == "nearest":
                 seen = self._distances(prev_tips, self._targets(info))
-                ts = co.apply_learned_assignment(ts, tk, action.assign, st.reachable, None, seen)
+                ts = co.apply_learned_assignment(ts, tk, action.assign, self._allowed(ts), None, seen)
             else:  # "index", or "continuity" (the previous process's arm first, then index)
                 ts = co.apply_learned_assignment(
-                    ts, tk, action.assign, st.reachable, st.arm_order,
+                    ts, tk, action.assign, self._allowed(ts), st.arm_order,
                     continuity=cfg.learned_conflicts == "continuity",
                 )  # fmt: skip
 
@@ -458,6 +468,9 @@ class MultiArmEnv:
         d_now = jnp.linalg.norm(tips - targets[a_t], axis=-1)
         pending = ~jnp.all(co.task_done(ts, tk))
         ts_new, adv = co.advance(ts, tk, busy & (d_now < cfg.tip_tolerance), cfg.steps_per_time_unit)
+        released = jnp.zeros_like(busy)
+        if cfg.stall_release_steps > 0:
+            ts_new, released = co.release_stalled(ts_new, cfg.stall_release_steps)
         step_no = info["step"] + 1
         all_done = jnp.all(co.task_done(ts_new, tk))
         ts_new = self._coordinate(ts_new, tips, targets)
@@ -507,7 +520,8 @@ class MultiArmEnv:
             would_intervene=would,
             suppressed=suppressed,
             waiting=waiting,
-            decision_point=co.decision_point(ts_new, tk, st.reachable),
+            decision_point=co.decision_point(ts_new, tk, self._allowed(ts_new)),
+            released=released,
             reward_terms=terms,
         )
         obs, gs = self._observe(data, info, k_obs)

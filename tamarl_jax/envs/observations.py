@@ -135,8 +135,8 @@ def build(st, q) -> tuple[jnp.ndarray, jnp.ndarray]:
     ``st``: the env's static arrays (attributes used below); ``q``: a dict of this step's quantities:
     tips [N,3], qpos [nq], qvel [nv], commands [N,C] (rad), ts (TaskState), done [T], ready [T],
     progress_frac [T], remaining [T] and task_remaining [T] (time units), targets [T,3], dist [N,T],
-    at_target [N], linking [N,N], writhe [N], gaps [N,N] (surface clearance), braid_length,
-    braid_overflow, time (scalar fraction).
+    at_target [N], allowed [N,T] (pairs an assignment may make: reach minus release bars), linking
+    [N,N], writhe [N], gaps [N,N] (surface clearance), braid_length, braid_overflow, time (scalar fraction).
     """
     f = jnp.float32
     n, t = st.num_agents, st.num_tasks
@@ -153,7 +153,7 @@ def build(st, q) -> tuple[jnp.ndarray, jnp.ndarray]:
     joint = lambda v: jnp.where(st.joint_valid, v[st.joint_adr], 0.0).reshape(n, -1)
     gaps = jnp.minimum(q["gaps"], CLEARANCE_CLIP)
     per_task = lambda v: jnp.where(busy, jnp.asarray(v, f)[a_t], 0.0)
-    available = (~busy)[:, None] & q["ready"][None, :] & st.reachable
+    available = (~busy)[:, None] & q["ready"][None, :] & q["allowed"]
     time = jnp.full((n, 1), q["time"], f)
     obs = jnp.concatenate(
         [

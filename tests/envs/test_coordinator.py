@@ -214,6 +214,39 @@ def test_advance_holds_completes_frees_and_readies_the_next_process(abc):
     assert int(co.remaining_steps(ts, tasks, 1)[1]) == 1 and int(co.remaining_work(ts, tasks, 1)[1]) == 1
 
 
+def test_stalled_arms_are_released_and_barred_from_their_task_for_a_while(abc):
+    """advance counts the steps a busy arm's process did not advance; release_stalled frees the arm at
+    the limit (progress kept, process ready again) and bars that one (arm, task) pair for as long."""
+    tasks, _ = abc
+    ts = _state(busy=((0, 0), (1, 2)))
+    step = jax.jit(co.advance, static_argnums=3)
+    release = jax.jit(co.release_stalled, static_argnums=1)
+    at = jnp.asarray([True, False, False])  # arm 0 holds A's target, arm 1 never reaches C's
+    for k in range(2):
+        ts, _ = step(ts, tasks, at, 4)
+        ts, rel = release(ts, 3)
+        assert np.asarray(ts.stalled).tolist() == [0, k + 1, 0] and not rel.any()
+    ts, _ = step(ts, tasks, jnp.asarray([False, False, False]), 4)  # arm 0 misses one step: 1, not 3
+    ts, rel = release(ts, 3)
+    assert np.asarray(rel).tolist() == [False, True, False]
+    assert np.asarray(ts.arm_task).tolist() == [0, -1, -1] and np.asarray(ts.task_arm).tolist() == [0, -1, -1]
+    assert np.asarray(ts.stalled).tolist() == [1, 0, 0] and int(ts.progress[0]) == 2
+    assert np.asarray(co.ready_processes(ts, tasks)).tolist() == [False, False, True]  # C is ready again
+    allowed = np.asarray(co.allowed_pairs(ts, jnp.ones((3, 3), bool)))
+    assert (~allowed).sum() == 1 and not allowed[1, 2]  # only arm 1 may not retake C
+    # the learned and greedy coordinators respect the bar: C goes to arm 2, never back to arm 1
+    allowed = co.allowed_pairs(ts, jnp.ones((3, 3), bool))
+    learned = co.apply_learned_assignment(ts, tasks, jnp.asarray([-1, 2, 2]), allowed)
+    assert np.asarray(learned.arm_task).tolist() == [0, -1, 2]
+    greedy = co.greedy_assign(ts, tasks, jnp.asarray([[9, 9, 9], [9, 9, 0.0], [9, 9, 5.0]]), allowed)
+    assert np.asarray(greedy.arm_task).tolist() == [0, -1, 2]
+    # the bar counts down and lifts after `limit` further steps
+    for k in range(3):
+        ts, rel = release(ts, 3)
+        assert int(ts.barred_left[1]) == 2 - k and not rel.any()
+    assert int(ts.barred[1]) == -1 and np.asarray(co.allowed_pairs(ts, jnp.ones((3, 3), bool))).all()
+
+
 def test_choice_mask_lets_an_arm_decline_only_where_nothing_is_available():
     available = jnp.asarray([[True, False, True], [False, False, False]])
     forced = np.asarray(co.choice_mask(available))

@@ -6,8 +6,8 @@ Compile time dominates on a CPU, so the module compiles two programs and reuses 
 - ``main``: scene ``simple`` with the safety layer in ``monitor`` mode; one jit(scan(vmap(step))) chunk of
   ``CHUNK`` steps over ``BATCH`` environments of three kinds (random actions, a scripted IK policy, a
   scripted crossing of arms 1 and 2), called ``CHUNKS`` times (and once more for determinism).
-- ``aux``: ``active`` safety, ``learned`` coordinator, a 30-step time limit, every randomisation hook
-  on, ``debug`` on and contacts off (for the contact-free path): one short rollout.
+- ``aux``: ``active`` safety, ``learned`` coordinator with stall release, a 30-step time limit, every
+  randomisation hook on, ``debug`` on and contacts off (for the contact-free path): one short rollout.
 """
 
 import dataclasses
@@ -189,6 +189,7 @@ def aux():
         target_jitter=0.01,
         obs_noise=0.01,
         debug=True,
+        stall_release_steps=6,
         scene=dict(arm_obstacle_contacts=False),
     )
     n_steps = 36
@@ -203,6 +204,8 @@ def aux():
                 metrics=new.metrics,
                 step=new.info["step"],
                 arm_task=new.info["task"].arm_task,
+                released=new.info["released"],
+                barred=new.info["task"].barred,
                 suppressed=new.info["suppressed"],
                 waiting=new.info["waiting"],
                 would=new.info["would_intervene"],
@@ -487,6 +490,16 @@ def test_learned_assignment_in_env(aux):
     was_free = before.info["task"].arm_task[:, : BATCH - 1] < 0
     new = was_free & (arm_task >= 0)
     np.testing.assert_array_equal(arm_task[new], rec["assign"][:, : BATCH - 1][new])
+    # stall release (6 steps): random arms rarely hold a target, so assignments are released; a
+    # released arm is free after the step and barred from its task, which it never retakes while barred
+    rel = rec["released"][:, : BATCH - 1]
+    assert rel.sum() > 0
+    prev_task = before.info["task"].arm_task[:, : BATCH - 1]
+    assert (prev_task[rel] >= 0).all() and (arm_task[rel] == -1).all()
+    np.testing.assert_array_equal(rec["barred"][:, : BATCH - 1][rel], prev_task[rel])
+    barred_now = before.info["task"].barred[:, : BATCH - 1]
+    retook = new & (barred_now >= 0) & (arm_task == barred_now)
+    assert not retook.any()
 
 
 @pytest.mark.parametrize(

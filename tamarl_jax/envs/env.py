@@ -345,6 +345,7 @@ class MultiArmEnv:
             letters=jnp.zeros((st.num_agents * (st.num_agents - 1) // 2,), jnp.int32),
             non_generic=jnp.zeros((), bool),
             prev_commands=self.cache_commands[i],
+            assign_shaping=jnp.zeros((st.num_agents,), jnp.float32),
             target_pos=target_pos,
             obstacle_pos=obstacle_pos,
             fault=fault,
@@ -471,6 +472,20 @@ class MultiArmEnv:
         released = jnp.zeros_like(busy)
         if cfg.stall_release_steps > 0:
             ts_new, released = co.release_stalled(ts_new, cfg.stall_release_steps)
+        progress_delta = jnp.where(busy, d_prev - d_now, 0.0)
+        precision_delta = (
+            None  # off (the default): nothing computed
+            if cfg.reward_precision == 0
+            else jnp.where(
+                busy, jnp.exp(-d_now / cfg.precision_scale) - jnp.exp(-d_prev / cfg.precision_scale), 0.0
+            )
+        )
+        # approach shaping earned on the current assignment (reward units), paid back on a stall release
+        shaping = cfg.reward_progress * progress_delta
+        if precision_delta is not None:
+            shaping = shaping + cfg.reward_precision * precision_delta
+        earned = jnp.where(busy, info["assign_shaping"] + shaping, 0.0)
+        payback = jnp.where(released, earned, 0.0)
         step_no = info["step"] + 1
         all_done = jnp.all(co.task_done(ts_new, tk))
         ts_new = self._coordinate(ts_new, tips, targets)
@@ -482,12 +497,9 @@ class MultiArmEnv:
         entangled = entanglement(cfg, topo.linking, topo.writhe, word.length)
         reward, team, terms = compute_rewards(
             cfg,
-            progress_delta=jnp.where(busy, d_prev - d_now, 0.0),
-            precision_delta=None  # off (the default): nothing computed
-            if cfg.reward_precision == 0
-            else jnp.where(
-                busy, jnp.exp(-d_now / cfg.precision_scale) - jnp.exp(-d_prev / cfg.precision_scale), 0.0
-            ),
+            progress_delta=progress_delta,
+            precision_delta=precision_delta,
+            release_payback=payback,
             process_completed=adv.process_completed,
             task_completed=adv.task_completed,
             success_now=all_done & pending,
@@ -513,6 +525,10 @@ class MultiArmEnv:
             letters=letters,
             non_generic=non_generic,
             prev_commands=cmd,
+            # kept while the same assignment goes on (not completed, released or replaced)
+            assign_shaping=jnp.where(
+                (ts_new.arm_task == ts.arm_task) & ~adv.process_completed & ~released, earned, 0.0
+            ).astype(jnp.float32),
             collision=collided,
             collision_kind=jnp.stack([jnp.any(arm_arm, axis=1), self_hit, static], axis=1),
             progressing=adv.progressing,

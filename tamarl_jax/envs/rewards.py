@@ -26,6 +26,10 @@ Rewards of arm i (``reward_*`` added, ``penalty_*`` subtracted; coefficients in 
     intervention -penalty_intervention if the safety layer replaced its command (active mode; also
                                        would-be interventions in monitor mode when
                                        ``penalize_monitor_interventions``)
+    release      -(progress + precision earned on the assignment) if the stall release freed the arm
+                 this step: approach shaping pays only while an assignment lasts, so without the
+                 pay-back a policy could earn it again and again by approaching, stalling and being
+                 reassigned (a one-seed CPU run did: return -10 against -45, and no task completed)
 
 plus two shared terms that no single arm causes: ``success`` (+reward_success once, when the last
 task completes) and ``braid`` (-penalty_braid per letter the reduced braid word grew this step). The
@@ -62,6 +66,7 @@ AGENT_TERMS = (
     "collision",
     "idle",
     "intervention",
+    "release",
 )
 SHARED_TERMS = ("success", "braid")
 STEP_METRICS = ("entangled", "collisions", "interventions", "idle", "nonfinite")
@@ -128,6 +133,7 @@ def compute_rewards(
     collided,
     idle,
     intervened,
+    release_payback=None,
 ):
     """Per-agent rewards [N], team reward (scalar) and every term ({name: [N] or scalar}).
 
@@ -136,7 +142,8 @@ def compute_rewards(
     ``process_completed``, ``task_completed``, ``collided``, ``idle``, ``intervened`` (bool);
     ``success_now`` (scalar bool: the episode's last task completed this step); ``linking [N, N]``,
     ``writhe [N]``; ``braid_growth`` (scalar, letters the reduced word grew, negative allowed: only
-    growth is penalised).
+    growth is penalised); ``release_payback [N]`` (None: 0): the shaping (progress + precision, in
+    reward units) the arm earned on an assignment the stall release ended this step.
     """
     f = jnp.float32
     n = writhe.shape[-1]
@@ -152,6 +159,9 @@ def compute_rewards(
         "collision": -cfg.penalty_collision * collided.astype(f),
         "idle": -cfg.penalty_idle * idle.astype(f),
         "intervention": -cfg.penalty_intervention * intervened.astype(f),
+        "release": -(
+            jnp.zeros_like(progress_delta, f) if release_payback is None else release_payback.astype(f)
+        ),
     }
     shared = {
         "success": cfg.reward_success * jnp.asarray(success_now, f),

@@ -205,6 +205,8 @@ def aux():
                 step=new.info["step"],
                 arm_task=new.info["task"].arm_task,
                 released=new.info["released"],
+                progress_term=new.info["reward_terms"]["progress"],
+                release_term=new.info["reward_terms"]["release"],
                 barred=new.info["task"].barred,
                 suppressed=new.info["suppressed"],
                 waiting=new.info["waiting"],
@@ -500,6 +502,18 @@ def test_learned_assignment_in_env(aux):
     barred_now = before.info["task"].barred[:, : BATCH - 1]
     retook = new & (barred_now >= 0) & (arm_task == barred_now)
     assert not retook.any()
+    # a release pays back exactly the approach shaping earned on that assignment (no cycle can farm it)
+    prog, pay = rec["progress_term"][:, : BATCH - 1], rec["release_term"][:, : BATCH - 1]
+    trunc = rec["truncated"][:, : BATCH - 1, None]
+    acc, checked = np.zeros(prog.shape[1:]), 0
+    for t in range(prog.shape[0]):
+        acc = acc + prog[t]
+        live = ~trunc[t]  # at a time limit the state shown is the fresh episode's
+        np.testing.assert_allclose(pay[t][rel[t] & live], -acc[rel[t] & live], atol=1e-4)
+        assert (pay[t][~rel[t] & live] == 0).all()
+        checked += int((rel[t] & live & (np.abs(acc) > 1e-3)).sum())
+        acc = np.where((arm_task[t] < 0) | trunc[t], 0.0, acc)
+    assert checked > 0
 
 
 @pytest.mark.parametrize(

@@ -67,6 +67,7 @@ from tamarl_jax.envs.rewards import (
     METRICS,
     SHARED_TERMS,
     STEP_METRICS,
+    approach_shaping,
     collisions,
     compute_rewards,
     entanglement,
@@ -472,20 +473,9 @@ class MultiArmEnv:
         released = jnp.zeros_like(busy)
         if cfg.stall_release_steps > 0:
             ts_new, released = co.release_stalled(ts_new, cfg.stall_release_steps)
-        progress_delta = jnp.where(busy, d_prev - d_now, 0.0)
-        precision_delta = (
-            None  # off (the default): nothing computed
-            if cfg.reward_precision == 0
-            else jnp.where(
-                busy, jnp.exp(-d_now / cfg.precision_scale) - jnp.exp(-d_prev / cfg.precision_scale), 0.0
-            )
+        progress_delta, precision_delta, earned = approach_shaping(
+            cfg, busy, d_prev, d_now, info["assign_shaping"]
         )
-        # approach shaping earned on the current assignment (reward units), paid back on a stall release
-        shaping = cfg.reward_progress * progress_delta
-        if precision_delta is not None:
-            shaping = shaping + cfg.reward_precision * precision_delta
-        earned = jnp.where(busy, info["assign_shaping"] + shaping, 0.0)
-        payback = jnp.where(released, earned, 0.0)
         step_no = info["step"] + 1
         all_done = jnp.all(co.task_done(ts_new, tk))
         ts_new = self._coordinate(ts_new, tips, targets)
@@ -499,7 +489,7 @@ class MultiArmEnv:
             cfg,
             progress_delta=progress_delta,
             precision_delta=precision_delta,
-            release_payback=payback,
+            release_payback=jnp.where(released, earned, 0.0),
             process_completed=adv.process_completed,
             task_completed=adv.task_completed,
             success_now=all_done & pending,

@@ -119,6 +119,22 @@ def collisions(cfg: EnvConfig, clearance, link_radius, contact_dist=None, contac
     return jnp.any(arm_arm, axis=1) | self_hit | static, arm_arm, self_hit, static
 
 
+def approach_shaping(cfg: EnvConfig, busy, d_prev, d_now, carried):
+    """(progress_delta, precision_delta, earned), per arm [N], for arms ``busy`` at the step's start
+    with tip-to-target distances ``d_prev`` -> ``d_now``: the inputs of the progress and precision
+    terms (``precision_delta`` None when ``reward_precision`` is 0: nothing computed), and the shaping
+    earned on the current assignment so far in reward units (``carried`` plus this step's), which a
+    stall release pays back."""
+    progress_delta = jnp.where(busy, d_prev - d_now, 0.0)
+    shaping = cfg.reward_progress * progress_delta
+    precision_delta = None
+    if cfg.reward_precision != 0:
+        s = cfg.precision_scale
+        precision_delta = jnp.where(busy, jnp.exp(-d_now / s) - jnp.exp(-d_prev / s), 0.0)
+        shaping = shaping + cfg.reward_precision * precision_delta
+    return progress_delta, precision_delta, jnp.where(busy, carried + shaping, 0.0)
+
+
 def compute_rewards(
     cfg: EnvConfig,
     *,
@@ -216,6 +232,7 @@ __all__ = [
     "METRICS",
     "SHARED_TERMS",
     "STEP_METRICS",
+    "approach_shaping",
     "collisions",
     "compute_rewards",
     "entanglement",

@@ -426,6 +426,17 @@ def test_precision_shaping_pays_most_near_the_target():
     assert not np.asarray(terms["precision"]).any()
     with pytest.raises(ValueError, match="precision_scale"):
         make_env_config("simple", precision_scale=0.0)
+    # approach_shaping: the env's inputs of both terms, and the shaping an assignment earned so far
+    from tamarl_jax.envs.rewards import approach_shaping
+
+    carried = jnp.asarray([1.0, 0.5, 0.0, 7.0])
+    args = (jnp.asarray(busy), jnp.asarray(d_prev), jnp.asarray(d_now), carried)
+    dp, pd, earned = approach_shaping(cfg, *args)
+    np.testing.assert_allclose(dp, np.where(busy, d_prev - d_now, 0.0), rtol=1e-6)
+    np.testing.assert_allclose(pd, prec, rtol=1e-5, atol=1e-7)
+    want = np.where(busy, carried + cfg.reward_progress * (d_prev - d_now) + 2.0 * prec, 0.0)
+    np.testing.assert_allclose(earned, want, rtol=1e-5)
+    assert approach_shaping(off, *args)[1] is None
 
 
 # --------------------------------------------------------------------------- safety modes

@@ -484,7 +484,8 @@ class MultiArmEnv:
         idle = pending & ~adv.progressing
         charged = cfg.safety.mode == "active" or cfg.penalize_monitor_interventions
         intervened = would if charged else jnp.zeros_like(would)
-        entangled = entanglement(cfg, topo.linking, topo.writhe, word.length)
+        max_linking = max_pair_linking(topo.linking)
+        entangled = entanglement(cfg, max_linking, topo.writhe, word.length)
         reward, team, terms = compute_rewards(
             cfg,
             progress_delta=progress_delta,
@@ -547,7 +548,7 @@ class MultiArmEnv:
             team=team,
             braid_length=word.length,
             nonfinite=nonfinite,
-            max_linking=max_pair_linking(topo.linking),
+            max_linking=max_linking,
         )
         if cfg.debug:
             jax.debug.callback(report_nonfinite, nonfinite, step_no)

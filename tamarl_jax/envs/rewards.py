@@ -92,12 +92,11 @@ def max_pair_linking(linking) -> jnp.ndarray:
     return jnp.max(jnp.where(_offdiag(n), jnp.abs(linking), 0.0))
 
 
-def entanglement(cfg: EnvConfig, linking, writhe, braid_length) -> jnp.ndarray:
-    """Scalar bool: the ``entangled`` flag (module doc)."""
-    n = writhe.shape[-1]
+def entanglement(cfg: EnvConfig, max_linking, writhe, braid_length) -> jnp.ndarray:
+    """Scalar bool: the ``entangled`` flag (module doc); ``max_linking`` from :func:`max_pair_linking`
+    (some pair's |Lk| is over the bound exactly when the largest is)."""
     lk, wr, br = cfg.entanglement_thresholds
-    pair = jnp.any(_offdiag(n) & (jnp.abs(linking) > lk))
-    return pair | jnp.any(jnp.abs(writhe) > wr) | (braid_length > br)
+    return (max_linking > lk) | jnp.any(jnp.abs(writhe) > wr) | (braid_length > br)
 
 
 def collisions(cfg: EnvConfig, clearance, link_radius, contact_dist=None, contact_arm=None):

@@ -78,9 +78,9 @@ def _commit() -> str:
 def markdown(results: list[dict]) -> str:
     head = "| scenario | row | " + " | ".join(c for _, c in COLUMNS) + " | env steps / seed | seeds |"
     lines = [head, "|" + " --- |" * (len(COLUMNS) + 4)]
+    dec = {k: DECIMALS.get(k, 1) for k, _ in COLUMNS}
     for r in results:
         m = r["summary"]["metrics"]
-        dec = {k: DECIMALS.get(k, 1) for k, _ in COLUMNS}
         cells = [f"{m[k]['mean']:.{dec[k]}f} +- {m[k]['std']:.{dec[k]}f}" for k, _ in COLUMNS]
         lines.append(f"| {r['scenario']} | {r['row']} | " + " | ".join(cells)
                      + f" | {r['summary']['env_steps_per_seed']} | {r['summary']['seeds']} |")  # fmt: skip

@@ -60,14 +60,17 @@ sweep) for kv in ${SWEEP_SETS:-jacobian=dense eulerdamp=false iterations=1}; do 
       done ;;
 trainbench) stage trainbench "${T_TB:-200}" python3 $B/train.py --algos ${TB_A:-ta_mappo mappo} --scenarios simple \
        --batches ${TB_B:-1024} --rollout 64 --updates 2 --repeats 2 --json "$OUT/train.json" ;;
-runs) for a in ${ALGOS:-ta_mappo mappo}; do
-        stage "run_$a" "${T_RUN:-270}" python3 -m tamarl_jax.train --algo "$a" --scenario "${SCEN:-simple}" \
+runs) # ALGOS entries are ALGO or LABEL=ALGO; a label's own arguments come from ARGS_<LABEL>, e.g.
+      # ALGOS="masac masac_nocdq=masac" ARGS_masac_nocdq="--learner.no-clipped-double-q"
+      for spec in ${ALGOS:-ta_mappo mappo}; do
+        a=${spec#*=}; lab=${spec%%=*}; extra="ARGS_$lab"
+        stage "run_$lab" "${T_RUN:-270}" python3 -m tamarl_jax.train --algo "$a" --scenario "${SCEN:-simple}" \
           --seeds 3 --updates "${UPD:-60}" --updates-per-chunk "${UPC:-10}" --eval-episodes 64 \
-          --run-root /tmp/runs --no-progress ${RUN_ARGS:-}
-        d=$(ls -d /tmp/runs/"$a"-* 2>/dev/null | tail -1)
+          --run-root "/tmp/runs/$lab" --no-progress ${RUN_ARGS:-} ${!extra:-}
+        d=$(ls -d /tmp/runs/"$lab"/"$a"-* 2>/dev/null | tail -1)
         if [ -n "$d" ]; then
-          cp "$d/metrics.jsonl" "$OUT/${a}_metrics.jsonl" 2>/dev/null
-          cp "$d/summary.json" "$OUT/${a}_summary.json" 2>/dev/null
+          cp "$d/metrics.jsonl" "$OUT/${lab}_metrics.jsonl" 2>/dev/null
+          cp "$d/summary.json" "$OUT/${lab}_summary.json" 2>/dev/null
         fi
       done ;;
 *) echo "unknown stage $s" | tee -a "$LOG" ;;

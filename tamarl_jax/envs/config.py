@@ -102,8 +102,16 @@ class EnvConfig:
     # type, so a shared actor need not learn one inverse kinematics per mount (the global state's
     # shared part stays in world)
     obs_frame: str = "world"
+    # What an action's commands mean. "absolute" (default): the wanted section bend, x bend limit,
+    # approached at the arm's max_bend_rate. "rate": the change of the section bend this step, x
+    # max_bend_rate x control_dt (the applied commands integrate it, clipped to the bend limit). Why:
+    # in "absolute" mode a Gaussian policy's noise (0.6 x limit at init) is 16x the reacher's per-step
+    # rate, so the rate limit saturates: the arm follows sign(want - prev), and neither the noise's
+    # std nor a small shift of the mean changes where it goes by much (experiments/README.md)
+    command_mode: str = "absolute"
     fault_prob: float = 0.0  # per arm and episode: probability of an actuator fault
-    fault_gain: float = 0.5  # a faulty arm's commands are scaled by this
+    # A faulty arm's commands are scaled by this ("rate" mode: its per-step changes, a slower arm)
+    fault_gain: float = 0.5
     # ----------------------------------------------------------------- reset cache and numerics
     num_initial_states: int = 64  # cached initial states that resets draw from
     init_bend: float = 0.1  # initial section commands ~ U(-init_bend, init_bend) * bend limit
@@ -294,6 +302,8 @@ def validate(cfg: EnvConfig) -> None:
         raise ValueError(f"init_bend is a fraction of the bend limit, in [0, 1], got {cfg.init_bend}")
     if not math.isfinite(cfg.braid_axis_angle):
         raise ValueError(f"braid_axis_angle must be finite, got {cfg.braid_axis_angle}")
+    if cfg.command_mode not in ("absolute", "rate"):
+        raise ValueError(f"command_mode must be 'absolute' or 'rate', got {cfg.command_mode!r}")
     if cfg.obs_frame not in ("world", "mount"):
         raise ValueError(f"obs_frame must be 'world' or 'mount', got {cfg.obs_frame!r}")
     if cfg.topology_impl not in ("auto", "xla", "kernel", "interpret"):

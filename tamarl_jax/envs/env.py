@@ -9,8 +9,10 @@ One control step (``scene.control_dt``, 50 ms by default):
 1. ``coordinator == "learned"``: apply ``action.assign`` (:func:`~.coordinator.apply_learned_assignment`)
    to the task state the agents observed.
 2. Commands ``clip(action.commands, -1, 1) * bend limit`` (padding ignored), rate-limited to
-   ``max_bend_rate * control_dt`` per step from the previous applied commands; faulty arms (actuator
-   fault hook, drawn per episode) scaled by ``fault_gain``; then the safety layer
+   ``max_bend_rate * control_dt`` per step from the previous applied commands (``command_mode=
+   "rate"``: ``previous + clip(action.commands, -1, 1) * max_bend_rate * control_dt``, clipped to the
+   bend limit); faulty arms (actuator fault hook, drawn per episode) scaled by ``fault_gain`` (in
+   ``"rate"`` mode their per-step change); then the safety layer
    (:func:`~.safety.safety_filter`, skipped when its mode is ``off``) with the current topology.
 3. ``ctrl`` from the section commands; ``scene.substeps`` ``mjx.step``s in a ``lax.fori_loop``.
 4. Positions: after ``mjx.step`` the kinematics (``xpos``, ``site_xpos``) and contacts belong to the
@@ -113,6 +115,21 @@ def make_env(scenario: str | EnvConfig = "simple", **overrides) -> MultiArmEnv:
 
 class _Static:
     """Constant arrays closed over by reset / step (device arrays, embedded as jit constants)."""
+
+
+def applied_commands(mode: str, action: jax.Array, prev: jax.Array, limit, rate, gain=None) -> jax.Array:
+    """The section commands [N, C] (rad) a step applies, before the safety layer (module doc, 2.).
+
+    ``mode`` is ``EnvConfig.command_mode``; ``action`` the agents' commands (clipped to [-1, 1]);
+    ``prev`` the previous applied commands; ``limit`` [N, C] the bend limits (0 on padding);
+    ``rate`` [N, 1] the largest change per step; ``gain`` [N, 1] the actuator-fault factors or None.
+    """
+    a = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
+    if mode == "rate":  # the bend's change this step; a fault slows the arm
+        step = a * rate if gain is None else a * rate * gain
+        return jnp.clip(prev + step, -limit, limit)
+    cmd = prev + jnp.clip(a * limit - prev, -rate, rate)
+    return cmd if gain is None else cmd * gain  # a fault weakens the arm
 
 
 class MultiArmEnv:
@@ -424,10 +441,8 @@ class MultiArmEnv:
 
         # ---- commands: clip, rate limit, faults, safety
         prev = info["prev_commands"]
-        want = jnp.clip(jnp.asarray(action.commands, jnp.float32), -1.0, 1.0) * st.limit
-        cmd = prev + jnp.clip(want - prev, -st.rate, st.rate)
-        if cfg.fault_prob > 0:
-            cmd = cmd * jnp.where(info["fault"][:, None], cfg.fault_gain, 1.0)
+        gain = jnp.where(info["fault"][:, None], cfg.fault_gain, 1.0) if cfg.fault_prob > 0 else None
+        cmd = applied_commands(cfg.command_mode, action.commands, prev, st.limit, st.rate, gain)
         busy = ts.arm_task >= 0
         arm_prio = jnp.where(busy, tk.priority[jnp.maximum(ts.arm_task, 0)] + 1, 0)
         if cfg.safety.mode != "off":

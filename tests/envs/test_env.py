@@ -584,6 +584,38 @@ def test_mount_frame_observations_are_the_world_ones_rotated():
         make_env("simple", obs_frame="base")
 
 
+def test_command_modes_absolute_and_rate():
+    """``command_mode``: "absolute" approaches the wanted bend at the rate limit; "rate" integrates the
+    action's per-step change. Rate actions of (want - prev) / rate reproduce absolute mode; zero holds;
+    the bend limit and padding (limit 0) bound the integral; a fault scales the change (a slower arm)."""
+    from tamarl_jax.envs.env import applied_commands
+
+    rng = np.random.default_rng(3)
+    limit = np.array([[2.0, 2.0, 0.0], [1.8, 1.8, 1.8]], np.float32)  # arm 0 has a padding entry
+    rate = np.array([[0.075], [0.15]], np.float32)
+    prev = (rng.uniform(-1, 1, (2, 3)) * limit).astype(np.float32)
+    a = rng.uniform(-1.5, 1.5, (2, 3)).astype(np.float32)  # beyond [-1, 1]: clipped
+    absolute = np.asarray(applied_commands("absolute", a, prev, limit, rate))
+    a1 = np.clip(a, -1, 1)
+    np.testing.assert_allclose(absolute, prev + np.clip(a1 * limit - prev, -rate, rate), atol=1e-7)
+    as_rate = np.where(limit > 0, (absolute - prev) / rate, 0.0)
+    assert np.abs(as_rate).max() <= 1 + 1e-6
+    np.testing.assert_allclose(applied_commands("rate", as_rate, prev, limit, rate), absolute, atol=1e-6)
+    np.testing.assert_array_equal(applied_commands("rate", np.zeros_like(a), prev, limit, rate), prev)
+    c = np.zeros_like(prev)
+    for _ in range(40):  # full speed ahead: reaches the bend limit (27 steps for arm 0) and stays
+        c = np.asarray(applied_commands("rate", np.ones_like(a), c, limit, rate))
+    np.testing.assert_allclose(c, limit, atol=1e-6)
+    gain = np.array([[0.5], [1.0]], np.float32)
+    slow = np.asarray(applied_commands("rate", a, prev, limit, rate, gain))
+    np.testing.assert_allclose(slow, np.clip(prev + a1 * rate * gain, -limit, limit), atol=1e-7)
+    assert slow[0, 2] == 0.0  # padding
+    weak = np.asarray(applied_commands("absolute", a, prev, limit, rate, gain))
+    np.testing.assert_allclose(weak, absolute * gain, atol=1e-7)
+    with pytest.raises(ValueError, match="command_mode"):
+        make_env_config("simple", command_mode="velocity")
+
+
 # --------------------------------------------------------------------------- NaN checks and errors
 def test_check_finite_raises_on_nan(main, aux):
     env, s = main["env"], main["state"]

@@ -78,6 +78,7 @@ from tamarl_jax.envs.rewards import (
 )
 from tamarl_jax.envs.safety import safety_filter
 from tamarl_jax.envs.scene import (
+    applied_commands,
     build_model,
     centerline_mask,
     centerlines,
@@ -115,21 +116,6 @@ def make_env(scenario: str | EnvConfig = "simple", **overrides) -> MultiArmEnv:
 
 class _Static:
     """Constant arrays closed over by reset / step (device arrays, embedded as jit constants)."""
-
-
-def applied_commands(mode: str, action: jax.Array, prev: jax.Array, limit, rate, gain=None) -> jax.Array:
-    """The section commands [N, C] (rad) a step applies, before the safety layer (module doc, 2.).
-
-    ``mode`` is ``EnvConfig.command_mode``; ``action`` the agents' commands (clipped to [-1, 1]);
-    ``prev`` the previous applied commands; ``limit`` [N, C] the bend limits (0 on padding);
-    ``rate`` [N, 1] the largest change per step; ``gain`` [N, 1] the actuator-fault factors or None.
-    """
-    a = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
-    if mode == "rate":  # the bend's change this step; a fault slows the arm
-        step = a * rate if gain is None else a * rate * gain
-        return jnp.clip(prev + step, -limit, limit)
-    cmd = prev + jnp.clip(a * limit - prev, -rate, rate)
-    return cmd if gain is None else cmd * gain  # a fault weakens the arm
 
 
 class MultiArmEnv:

@@ -60,6 +60,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
@@ -450,6 +451,21 @@ def clip_commands(commands: jnp.ndarray, index: SceneIndex) -> jnp.ndarray:
     return jnp.clip(commands, -index.command_limit, index.command_limit)
 
 
+def applied_commands(mode: str, action: jax.Array, prev: jax.Array, limit, rate, gain=None) -> jax.Array:
+    """The section commands [N, C] (rad) a step applies, before the safety layer (:mod:`.env` doc, step 2).
+
+    ``mode`` is ``EnvConfig.command_mode``; ``action`` the agents' commands (clipped to [-1, 1]);
+    ``prev`` the previous applied commands; ``limit`` [N, C] the bend limits (0 on padding);
+    ``rate`` [N, 1] the largest change per step; ``gain`` [N, 1] the actuator-fault factors or None.
+    """
+    a = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
+    if mode == "rate":  # the bend's change this step; a fault slows the arm
+        step = a * rate if gain is None else a * rate * gain
+        return jnp.clip(prev + step, -limit, limit)
+    cmd = prev + jnp.clip(a * limit - prev, -rate, rate)
+    return cmd if gain is None else cmd * gain  # a fault weakens the arm
+
+
 def section_commands_to_ctrl(commands: jnp.ndarray, index: SceneIndex) -> jnp.ndarray:
     """Section commands [..., N, C] (rad, per section and axis) -> actuator ctrl [..., nu].
 
@@ -488,6 +504,7 @@ __all__ = [
     "Obstacle",
     "SceneConfig",
     "SceneIndex",
+    "applied_commands",
     "build_mjcf",
     "build_model",
     "centerline_mask",

@@ -588,7 +588,7 @@ def test_command_modes_absolute_and_rate():
     """``command_mode``: "absolute" approaches the wanted bend at the rate limit; "rate" integrates the
     action's per-step change. Rate actions of (want - prev) / rate reproduce absolute mode; zero holds;
     the bend limit and padding (limit 0) bound the integral; a fault scales the change (a slower arm)."""
-    from tamarl_jax.envs.env import applied_commands
+    from tamarl_jax.envs.scene import applied_commands
 
     rng = np.random.default_rng(3)
     limit = np.array([[2.0, 2.0, 0.0], [1.8, 1.8, 1.8]], np.float32)  # arm 0 has a padding entry

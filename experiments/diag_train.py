@@ -124,11 +124,15 @@ for det in (True, False):
     r = jax.jit(lambda k, det=det: rollout(det, k))(jax.random.key(123))
     end = np.argmax(r["done"] | r["trunc"], axis=0)
     b = np.arange(B)
-    te = r["task_end"][np.maximum(end - 1, 0), b]
+    # The step that ends an episode returns the auto-reset state, so per-task state is read one step
+    # earlier; in an episode that ended in success the final step completed what was still open.
+    succ = r["done"][end, b]
+    te = r["task_end"][np.maximum(end - 1, 0), b].copy()
+    te[(te < 0) & succ[:, None]] = end[:, None].repeat(len(names), 1)[(te < 0) & succ[:, None]]
     out = dict(
         deterministic=det,
         tasks_mean=float(r["tasks"][end, b].mean()),
-        success=float(r["done"][end, b].mean()),
+        success=float(succ.mean()),
     )
     out["task_done_frac"] = {names[t]: float((te[:, t] >= 0).mean()) for t in range(len(names))}
     out["task_end_median"] = {
@@ -149,10 +153,16 @@ for det in (True, False):
                     key = f"{names[t]}.{int(r['process'][s - 1, e, t])}"
                     who.setdefault(key, {}).setdefault(arm, 0)
                     who[key][arm] += 1
+        if succ[e]:  # the final step completed the processes still assigned one step before it
+            for i_arm, t in enumerate(r["arm_task"][end[e] - 1, e]):
+                if t >= 0:
+                    key = f"{names[t]}.{int(r['process'][end[e] - 1, e, t])}"
+                    who.setdefault(key, {}).setdefault(i_arm, 0)
+                    who[key][i_arm] += 1
     out["process_done_by_arm"] = {k: who[k] for k in sorted(who)}
     # assignments held at the end of the episode that never completed: (arm, task, process, final dist)
     stuck = {}
-    for e in range(B):
+    for e in np.nonzero(~succ)[0]:
         s = int(end[e]) - 1
         for i_arm, t in enumerate(r["arm_task"][s, e]):
             if t >= 0:

@@ -63,8 +63,9 @@ class EnvConfig:
     reward_progress: float = 10.0  # per metre of decrease of the tip-to-assigned-target distance
     # Precision shaping (0 = off): reward_precision * the step's increase of exp(-d / precision_scale),
     # d the tip-to-assigned-target distance: the linear progress term pays 0.47 for closing the last 4.7 cm
-    # to the 3 cm tolerance, which trained arms failed to close (experiments/README.md); this pays most there
-    reward_precision: float = 0.0
+    # to the 3 cm tolerance, which trained arms failed to close (experiments/README.md); this pays most there.
+    # Default 5 (with rate commands): TA-MAPPO went from 1-2 tasks to all 4 on simple (experiments/README.md)
+    reward_precision: float = 5.0
     precision_scale: float = 0.03  # m
     reward_process: float = 1.0  # to the arm that completes a process
     reward_task: float = 5.0  # to the arm that completes a task's last process
@@ -102,13 +103,14 @@ class EnvConfig:
     # type, so a shared actor need not learn one inverse kinematics per mount (the global state's
     # shared part stays in world)
     obs_frame: str = "world"
-    # What an action's commands mean. "absolute" (default): the wanted section bend, x bend limit,
-    # approached at the arm's max_bend_rate. "rate": the change of the section bend this step, x
+    # What an action's commands mean. "absolute": the wanted section bend, x bend limit, approached
+    # at the arm's max_bend_rate. "rate" (default): the change of the section bend this step, x
     # max_bend_rate x control_dt (the applied commands integrate it, clipped to the bend limit). Why:
     # in "absolute" mode a Gaussian policy's noise (0.6 x limit at init) is 16x the reacher's per-step
     # rate, so the rate limit saturates: the arm follows sign(want - prev), and neither the noise's
-    # std nor a small shift of the mean changes where it goes by much (experiments/README.md)
-    command_mode: str = "absolute"
+    # std nor a small shift of the mean changes where it goes by much. With "rate", precision shaping and
+    # a lower initial std, TA-MAPPO completed simple in 9 CPU minutes (experiments/README.md, session 10)
+    command_mode: str = "rate"
     fault_prob: float = 0.0  # per arm and episode: probability of an actuator fault
     # A faulty arm's commands are scaled by this ("rate" mode: its per-step changes, a slower arm)
     fault_gain: float = 0.5

@@ -84,7 +84,9 @@ class MAPPOConfig:
     gae_lambda: float = 0.95
     clip_eps: float = 0.2
     value_clip: float = 0.2  # on normalised values (MAPPO's clip for the value, same as the ratio)
-    entropy_coef: float = 0.005
+    # 0.001 and log_std_init -1.2 (std 0.3) with the env's rate commands: the pair that completed simple
+    # (experiments/README.md, session 10); 0.005 and -0.5 (std 0.6) before, with absolute commands
+    entropy_coef: float = 0.001
     max_grad_norm: float = 10.0  # MAPPO's default
     huber_delta: float = 10.0  # MAPPO's default
     epochs: int = 5  # MAPPO uses 5-15; 5 for continuous control
@@ -93,7 +95,7 @@ class MAPPOConfig:
     critic_hidden: tuple[int, ...] = (256, 256)
     activation: str = "tanh"
     layer_norm: bool = False
-    log_std_init: float = -0.5
+    log_std_init: float = -1.2
     value_norm: bool = True
     # PopArt's output preservation with value_norm (normalize.preserve_outputs says why): off, a move
     # of the statistics moves every de-normalised prediction, which bootstrapped targets amplify.

@@ -117,7 +117,8 @@ def expected_crossing(env):
 # --------------------------------------------------------------------------- fixtures
 @pytest.fixture(scope="module")
 def main():
-    env = make_env("simple", safety="monitor")
+    # The scripted IK and crossing policies command bends ("absolute"; the default is "rate")
+    env = make_env("simple", safety="monitor", command_mode="absolute")
     table, err = ik_table(env.mj_model, env.index, env.index.target_pos)
     assert (err[:, list(env.cfg.task_targets)][env.reachable] < 0.01).all()  # IK reaches every pair
     table = jnp.asarray(table)
@@ -205,7 +206,7 @@ def aux():
                 step=new.info["step"],
                 arm_task=new.info["task"].arm_task,
                 released=new.info["released"],
-                progress_term=new.info["reward_terms"]["progress"],
+                shaping_term=new.info["reward_terms"]["progress"] + new.info["reward_terms"]["precision"],
                 release_term=new.info["reward_terms"]["release"],
                 barred=new.info["task"].barred,
                 suppressed=new.info["suppressed"],
@@ -405,7 +406,7 @@ def test_rewards_sum_to_team_reward_and_metrics_accumulate(main):
 
 def test_precision_shaping_pays_most_near_the_target():
     """reward_precision: the increase of exp(-d / precision_scale), so closing the last centimetres
-    pays more than the same distance far away; 0 (default) adds exactly nothing."""
+    pays more than the same distance far away; 0 (off) adds exactly nothing."""
     from tamarl_jax.envs.rewards import compute_rewards
 
     cfg = make_env_config("simple", reward_precision=2.0, precision_scale=0.03)
@@ -421,7 +422,8 @@ def test_precision_shaping_pays_most_near_the_target():
     np.testing.assert_allclose(terms["precision"], 2.0 * prec, rtol=1e-6)
     assert terms["precision"][1] > 10 * terms["precision"][0] > 0  # the same 4.7 cm, near vs far
     assert float(terms["precision"][3]) == 0.0
-    off = make_env_config("simple")
+    assert make_env_config("simple").reward_precision == 5.0  # on by default (experiments/README.md)
+    off = make_env_config("simple", reward_precision=0.0)
     _, _, terms = compute_rewards(off, precision_delta=jnp.asarray(prec, jnp.float32), **kw)
     assert not np.asarray(terms["precision"]).any()
     with pytest.raises(ValueError, match="precision_scale"):
@@ -473,17 +475,18 @@ def test_truncation_and_hooks(aux):
     t = env.cfg.max_steps - 1
     assert (rec["step"][t] == 0).all() and (rec["metrics"]["steps"][t] == env.cfg.max_steps).all()
     assert (rec["step"][t + 1] == 1).all()
-    # actuator faults: drawn per episode, about half the arms; a faulty, unreplaced arm gets gain x command
+    # actuator faults: drawn per episode, about half the arms; the default "rate" commands integrate
+    # the action x rate, a faulty, unreplaced arm's at gain x rate (a slower arm), within the bend limit
+    assert env.cfg.command_mode == "rate"
     fault = before.info["fault"][:, : BATCH - 1]
     assert 0 < fault.mean() < 1
     lim, rate = env.index.command_limit, env.index.max_bend_rate[:, None] * env.cfg.scene.control_dt
     prev = before.info["prev_commands"][:, : BATCH - 1]
-    want = np.clip(rec["commands"][:, : BATCH - 1], -1, 1) * lim
-    limited = prev + np.clip(want - prev, -rate, rate)
-    free = (
-        ~rec["would"][:, : BATCH - 1] & fault & ~trunc[:, : BATCH - 1, None]
-    )  # (at a reset: cached commands)
-    np.testing.assert_allclose(rec["prev_commands"][:, : BATCH - 1][free], 0.5 * limited[free], atol=1e-6)
+    step = np.clip(rec["commands"][:, : BATCH - 1], -1, 1) * rate
+    live = ~rec["would"][:, : BATCH - 1] & ~trunc[:, : BATCH - 1, None]  # (at a reset: cached commands)
+    for gain, arms in ((0.5, live & fault), (1.0, live & ~fault)):
+        want = np.clip(prev + gain * step, -lim, lim)
+        np.testing.assert_allclose(rec["prev_commands"][:, : BATCH - 1][arms], want[arms], atol=1e-6)
     # target jitter: about 1 cm, different per environment
     jitter = before.info["target_pos"][0] - env.index.target_pos
     assert 0.001 < np.abs(jitter).mean() < 0.03 and not np.allclose(jitter[0], jitter[1])
@@ -513,8 +516,9 @@ def test_learned_assignment_in_env(aux):
     barred_now = before.info["task"].barred[:, : BATCH - 1]
     retook = new & (barred_now >= 0) & (arm_task == barred_now)
     assert not retook.any()
-    # a release pays back exactly the approach shaping earned on that assignment (no cycle can farm it)
-    prog, pay = rec["progress_term"][:, : BATCH - 1], rec["release_term"][:, : BATCH - 1]
+    # a release pays back exactly the approach shaping (progress + precision) earned on that assignment
+    # (no cycle can farm it)
+    prog, pay = rec["shaping_term"][:, : BATCH - 1], rec["release_term"][:, : BATCH - 1]
     trunc = rec["truncated"][:, : BATCH - 1, None]
     acc, checked = np.zeros(prog.shape[1:]), 0
     for t in range(prog.shape[0]):

@@ -64,7 +64,8 @@ class EnvConfig:
     # Precision shaping (0 = off): reward_precision * the step's increase of exp(-d / precision_scale),
     # d the tip-to-assigned-target distance: the linear progress term pays 0.47 for closing the last 4.7 cm
     # to the 3 cm tolerance, which trained arms failed to close (experiments/README.md); this pays most there.
-    # Default 5 (with rate commands): TA-MAPPO went from 1-2 tasks to all 4 on simple (experiments/README.md)
+    # Default 5 (with rate commands): TA-MAPPO on simple from 1-2 of 4 tasks to 94% and 100% success in two
+    # one-seed CPU runs, 2.7 tasks (11% success, rising) over 3 seeds at 287k steps (experiments/README.md)
     reward_precision: float = 5.0
     precision_scale: float = 0.03  # m
     reward_process: float = 1.0  # to the arm that completes a process
@@ -109,7 +110,7 @@ class EnvConfig:
     # in "absolute" mode a Gaussian policy's noise (0.6 x limit at init) is 16x the reacher's per-step
     # rate, so the rate limit saturates: the arm follows sign(want - prev), and neither the noise's
     # std nor a small shift of the mean changes where it goes by much. With "rate", precision shaping and
-    # a lower initial std, TA-MAPPO completed simple in 9 CPU minutes (experiments/README.md, session 10)
+    # a lower initial std, TA-MAPPO learned simple far faster on CPU (experiments/README.md, session 10)
     command_mode: str = "rate"
     fault_prob: float = 0.0  # per arm and episode: probability of an actuator fault
     # A faulty arm's commands are scaled by this ("rate" mode: its per-step changes, a slower arm)

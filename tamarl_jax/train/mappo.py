@@ -84,7 +84,7 @@ class MAPPOConfig:
     gae_lambda: float = 0.95
     clip_eps: float = 0.2
     value_clip: float = 0.2  # on normalised values (MAPPO's clip for the value, same as the ratio)
-    # 0.001 and log_std_init -1.2 (std 0.3) with the env's rate commands: the pair that completed simple
+    # 0.001 and log_std_init -1.2 (std 0.3) with the env's rate commands: the pair that learned simple
     # (experiments/README.md, session 10); 0.005 and -0.5 (std 0.6) before, with absolute commands
     entropy_coef: float = 0.001
     max_grad_norm: float = 10.0  # MAPPO's default

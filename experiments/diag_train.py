@@ -127,8 +127,8 @@ for det in (True, False):
     # The step that ends an episode returns the auto-reset state, so per-task state is read one step
     # earlier; in an episode that ended in success the final step completed what was still open.
     succ = r["done"][end, b]
-    te = r["task_end"][np.maximum(end - 1, 0), b].copy()
-    te[(te < 0) & succ[:, None]] = end[:, None].repeat(len(names), 1)[(te < 0) & succ[:, None]]
+    te = r["task_end"][np.maximum(end - 1, 0), b]
+    te = np.where((te < 0) & succ[:, None], end[:, None], te)
     out = dict(
         deterministic=det,
         tasks_mean=float(r["tasks"][end, b].mean()),

@@ -8,11 +8,11 @@ One control step (``scene.control_dt``, 50 ms by default):
 
 1. ``coordinator == "learned"``: apply ``action.assign`` (:func:`~.coordinator.apply_learned_assignment`)
    to the task state the agents observed.
-2. Commands ``clip(action.commands, -1, 1) * bend limit`` (padding ignored), rate-limited to
-   ``max_bend_rate * control_dt`` per step from the previous applied commands (``command_mode=
-   "rate"``: ``previous + clip(action.commands, -1, 1) * max_bend_rate * control_dt``, clipped to the
-   bend limit); faulty arms (actuator fault hook, drawn per episode) scaled by ``fault_gain`` (in
-   ``"rate"`` mode their per-step change); then the safety layer
+2. Commands (:func:`~.scene.applied_commands`, padding ignored): ``command_mode="rate"`` (default)
+   ``previous + clip(action.commands, -1, 1) * max_bend_rate * control_dt``, clipped to the bend
+   limit; ``"absolute"`` ``clip(action.commands, -1, 1) * bend limit``, rate-limited to that change per
+   step from the previous applied commands. Faulty arms (actuator fault hook, drawn per episode) are
+   scaled by ``fault_gain`` (in ``"rate"`` mode their per-step change); then the safety layer
    (:func:`~.safety.safety_filter`, skipped when its mode is ``off``) with the current topology.
 3. ``ctrl`` from the section commands; ``scene.substeps`` ``mjx.step``s in a ``lax.fori_loop``.
 4. Positions: after ``mjx.step`` the kinematics (``xpos``, ``site_xpos``) and contacts belong to the

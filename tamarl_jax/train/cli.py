@@ -4,6 +4,7 @@
     python -m tamarl_jax.train --algo mappo --updates 50 --learner.actor-lr 3e-4 --env max_steps=200
     python -m tamarl_jax.train --algo ta_masac --learner.gradient-steps 128 --learner.no-clipped-double-q
     python -m tamarl_jax.train --resume runs/ta_mappo-simple-20261212-120000
+    python -m tamarl_jax.train --resume runs/ta_mappo-simple-20261212-120000 --updates 1000  # train on
 
 ``--algo`` and ``--scenario`` pick the preset (:func:`config.preset`, sized for the device); every other
 field of :class:`config.TrainConfig` (``--help`` lists them, with the preset's values) overrides it,
@@ -15,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 import tyro
 
@@ -23,17 +25,33 @@ from tamarl_jax.train import config as tc
 
 def parse(argv: list[str]) -> tuple[tc.TrainConfig | None, str | None]:
     """(config, None) for a new run, or (None, run folder) for ``--resume``."""
+    cfg, resume, _ = parse_with_extension(argv)
+    return cfg, resume
+
+
+def parse_with_extension(argv: list[str]) -> tuple[tc.TrainConfig | None, str | None, int | None]:
+    """:func:`parse` plus the ``--updates`` that may come with ``--resume`` (extend a finished run)."""
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--algo", default="ta_mappo")
     pre.add_argument("--scenario", default="simple")
     pre.add_argument("--resume", default=None)
     known, rest = pre.parse_known_args(argv)
     if known.resume is not None:
+        ext = argparse.ArgumentParser(add_help=False)
+        ext.add_argument("--updates", type=int, default=None)
+        extra, rest = ext.parse_known_args(rest)
         if rest:
             raise SystemExit(
-                f"--resume continues a run with its saved config; drop the other arguments {rest}"
+                f"--resume continues a run with its saved config (only --updates may raise its "
+                f"length); drop the other arguments {rest}"
             )
-        return None, known.resume
+        if extra.updates is not None:
+            saved = json.loads((Path(known.resume) / "config.json").read_text())["updates"]
+            if extra.updates < saved:
+                raise SystemExit(
+                    f"error: --updates {extra.updates} is below the run's {saved}; runs only grow"
+                )
+        return None, known.resume, extra.updates
     try:
         default = tc.preset(known.algo, known.scenario)
     except ValueError as e:
@@ -49,7 +67,7 @@ def parse(argv: list[str]) -> tuple[tc.TrainConfig | None, str | None]:
         config=(tyro.conf.AvoidSubcommands,),
     )
     try:
-        return tc.validate(cfg), None
+        return tc.validate(cfg), None, None
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
 
@@ -72,8 +90,8 @@ def _env_pairs(args: list[str]) -> list[str]:
 def main(argv: list[str] | None = None) -> dict:
     from tamarl_jax.train.trainer import train_run
 
-    cfg, resume = parse(sys.argv[1:] if argv is None else argv)
-    summary = train_run(cfg, resume=resume)
+    cfg, resume, extend_to = parse_with_extension(sys.argv[1:] if argv is None else argv)
+    summary = train_run(cfg, resume=resume, extend_to=extend_to)
     print(json.dumps({k: v for k, v in summary.items() if k != "metrics"}, indent=1))
     for k, v in summary["metrics"].items():
         print(

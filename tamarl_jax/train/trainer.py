@@ -13,6 +13,7 @@ every seed (:mod:`.evaluate`), ``summary.json`` (the study's columns, mean and s
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -182,16 +183,32 @@ def train_run(
     run_dir: str | Path | None = None,
     devices=None,
     stop_after: int | None = None,
+    extend_to: int | None = None,
 ) -> dict | None:
     """Train ``cfg`` (or continue the run in ``resume``) and return the evaluation summary.
 
     ``stop_after``: stop (as if killed) after that many chunks of this call, before evaluation, and
     return None: what the resume tests use to interrupt a run at a checkpoint.
+
+    ``extend_to``: with ``resume``, raise the run's ``updates`` to this many (never lower) and train
+    on from its last checkpoint. Nothing compiled depends on ``updates`` and a chunk's randomness
+    lives in the saved state, so the extended run's curve is the one a run started with that many
+    updates would have drawn; the earlier final evaluation stays in ``metrics.jsonl`` and
+    ``summary.json`` is rewritten after the new one.
     """
+    if extend_to is not None and resume is None:
+        raise ValueError("extend_to continues a saved run: pass resume as well")
     if resume is not None:
         run = Path(resume)
         saved = json.loads((run / "config.json").read_text())
         cfg = tc.validate(tc.from_dict(saved))
+        if extend_to is not None:
+            if extend_to < cfg.updates:
+                raise ValueError(
+                    f"extend_to={extend_to} is below the run's updates={cfg.updates}; runs only grow"
+                )
+            cfg = dataclasses.replace(cfg, updates=extend_to)
+            write_json_atomic(run / "config.json", tc.to_dict(cfg))
     else:
         cfg = tc.validate(cfg)
         run = Path(run_dir) if run_dir is not None else make_run_dir(cfg.run_root, cfg.algo, cfg.scenario)

@@ -4,6 +4,7 @@ configuration errors."""
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import jax
 import jax.numpy as jnp
@@ -12,7 +13,7 @@ import pytest
 
 from tamarl_jax.train import buffer as buf
 from tamarl_jax.train import config as tc
-from tamarl_jax.train.cli import parse
+from tamarl_jax.train.cli import parse, parse_with_extension
 from tamarl_jax.train.mappo import MAPPOConfig, mappo_config
 from tamarl_jax.train.normalize import (
     denormalize,
@@ -145,7 +146,7 @@ def test_bad_configurations_fail_at_once_naming_the_valid_choices():
         mappo_config(learning_rate=1.0)
 
 
-def test_cli_errors_and_presets():
+def test_cli_errors_and_presets(tmp_path):
     with pytest.raises(SystemExit, match="unknown algorithm 'foo'"):
         parse(["--algo", "foo"])
     with pytest.raises(SystemExit, match="unknown scenario"):
@@ -161,6 +162,13 @@ def test_cli_errors_and_presets():
     assert tc.from_dict(tc.to_dict(cfg)) == cfg
     with pytest.raises(SystemExit, match="--resume continues"):
         parse(["--resume", "runs/x", "--seeds", "2"])
+    # --updates alone may come with --resume, and only to lengthen the run
+    (tmp_path / "config.json").write_text(json.dumps(tc.to_dict(cfg)))
+    assert parse_with_extension(["--resume", str(tmp_path)]) == (None, str(tmp_path), None)
+    longer = parse_with_extension(["--resume", str(tmp_path), "--updates", str(cfg.updates + 5)])
+    assert longer == (None, str(tmp_path), cfg.updates + 5)
+    with pytest.raises(SystemExit, match="runs only grow"):
+        parse_with_extension(["--resume", str(tmp_path), "--updates", str(cfg.updates - 1)])
 
 
 def test_ablation_rows_switch_off_one_component_each():

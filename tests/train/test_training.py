@@ -69,6 +69,17 @@ def resumed_run(tmp_path_factory):
     return run, train_run(None, resume=run)
 
 
+@pytest.fixture(scope="module")
+def extended_run(tmp_path_factory):
+    """Half of TINY's updates run to the end (evaluation included), then extended to all of them."""
+    import dataclasses
+
+    run = tmp_path_factory.mktemp("train") / "extended"
+    half = dataclasses.replace(TINY, updates=TINY.updates // 2)
+    first = train_run(half, run_dir=run)
+    return run, first, train_run(None, resume=run, extend_to=TINY.updates)
+
+
 def _rows(run):
     return [{k: v for k, v in r.items() if not k.startswith("time/")} for r in read_metrics(run)]
 
@@ -107,6 +118,25 @@ def test_interrupted_and_resumed_run_equals_the_uninterrupted_one(full_run, resu
     assert _rows(full) == _rows(resumed)
     same = lambda a, b: json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)  # NaN == NaN here
     assert same(full_summary["metrics"], resumed_summary["metrics"])
+
+
+def test_an_extended_run_trains_on_as_if_it_had_been_started_longer(full_run, extended_run):
+    """``--resume RUN --updates N``: the training curve of the longer run, the first run's evaluation
+    kept in the log at its step, the new length saved, and shortening refused."""
+    (full, full_summary), (ext, first, ext_summary) = full_run, extended_run
+    train_rows = lambda run: [r for r in _rows(run) if not any(k.startswith("eval/") for k in r)]
+    assert train_rows(ext) == train_rows(full)
+    eval_steps = [r["step"] for r in read_metrics(ext) if "eval/succ_pct" in r]
+    assert eval_steps == [STEPS_PER_CHUNK, 2 * STEPS_PER_CHUNK]
+    assert first["env_steps_per_seed"] == STEPS_PER_CHUNK
+    assert ext_summary["env_steps_per_seed"] == 2 * STEPS_PER_CHUNK
+    same = lambda a, b: json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
+    assert same(full_summary["metrics"], ext_summary["metrics"])
+    assert json.loads((ext / "config.json").read_text())["updates"] == TINY.updates
+    with pytest.raises(ValueError, match="runs only grow"):
+        train_run(None, resume=ext, extend_to=TINY.updates - 1)
+    with pytest.raises(ValueError, match="pass resume"):
+        train_run(TINY, extend_to=TINY.updates)
 
 
 def test_evaluation_of_a_saved_run(full_run):

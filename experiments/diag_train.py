@@ -3,6 +3,7 @@
 process, per-arm idle / waiting / stuck assignments, coordinator decision points.
 
     python experiments/diag_train.py --minutes 8 [--algo ta_mappo] [--learner key=val ...] [--env key=val ...]
+    python experiments/diag_train.py --run runs/ta_mappo-simple-... --seed-index 2   # a saved run's seed
 """
 
 import argparse
@@ -10,6 +11,7 @@ import dataclasses
 import json
 import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -29,6 +31,8 @@ ap.add_argument("--learner", nargs="*", default=[])
 ap.add_argument("--env", nargs="*", default=[])
 ap.add_argument("--eval-envs", type=int, default=32)
 ap.add_argument("--seed", type=int, default=0)
+ap.add_argument("--run", default=None, help="instrument this run's last checkpoint instead of training")
+ap.add_argument("--seed-index", type=int, default=0, help="with --run: which of its seeds")
 a = ap.parse_args()
 p = tc.preset(a.algo, "simple", gpu=False)
 lo = {k: tc.parse_literal(v) for k, v in (s.split("=") for s in a.learner)}
@@ -43,14 +47,24 @@ cfg = dataclasses.replace(
     learner=dataclasses.replace(p.learner, **lo),
     progress=False,
 )
+if a.run is not None:
+    cfg = tc.from_dict(json.loads((Path(a.run) / "config.json").read_text()))
 print("config", json.dumps(tc.to_dict(cfg), default=str))
 sys.stdout.flush()
 c = Compiled(cfg)
 env, learner = c.env, c.learner
-runner = c.init(seed_keys(cfg))
+if a.run is not None:
+    from tamarl_jax.train.checkpoint import Checkpointer
+
+    with Checkpointer(a.run) as ckpt:
+        step = ckpt.latest_step()
+        runner, _ = ckpt.restore(step, c.like)
+    print(f"run {a.run}: checkpoint at {step} env steps per seed, seed index {a.seed_index}")
+else:
+    runner = c.init(seed_keys(cfg))
 t0 = time.time()
 chunks = 0
-while time.time() - t0 < a.minutes * 60 and chunks < a.max_chunks:
+while a.run is None and time.time() - t0 < a.minutes * 60 and chunks < a.max_chunks:
     runner, m = c.chunk(runner)
     chunks += 1
     m = jax.device_get(m)
@@ -72,7 +86,7 @@ while time.time() - t0 < a.minutes * 60 and chunks < a.max_chunks:
     )
     sys.stdout.flush()
 
-ls = jax.tree.map(lambda x: x[0], runner.learner)
+ls = jax.tree.map(lambda x: x[a.seed_index if a.run is not None else 0], runner.learner)
 B, S = a.eval_envs, env.cfg.max_steps
 reach = jnp.asarray(env.reachable)
 

@@ -119,15 +119,15 @@ def preset(algo: str, scenario: str = "simple", gpu: bool | None = None) -> Trai
     switches = dict(topology=ta, dual_pool=ta, hierarchy=ta)
     cls = LEARNER_CONFIGS[algo]
     if cls is MAPPOConfig:
-        # Minibatches of 2 environments' rollouts on the CPU, 64 on the GPU. With MAPPOConfig's default
-        # of 2 minibatches, a GPU update took 10 gradient steps on 65k transitions: over 6.55M steps per
-        # seed the policy moved by an approximate KL of 0.002 per update and its action std stayed at
-        # 0.61 (benchmarks/RESULTS.md). On the CPU, TA-MAPPO at 32 envs x 32 steps x 150 updates
-        # (2 seeds) completed 1.00 task per episode with 16 minibatches against 0.34 with 2
-        # (experiments/README.md); the GPU preset's 16 is not yet measured on a GPU.
-        learner = MAPPOConfig(**switches, minibatches=16 if gpu else 8)
+        # 8 minibatches (5 epochs: 40 gradient steps per update). With MAPPOConfig's default of 2, a
+        # GPU update took 10 gradient steps on 65k transitions: over 6.55M steps per seed the policy
+        # moved by an approximate KL of 0.002 per update and its action std stayed at 0.61
+        # (benchmarks/RESULTS.md). The GPU size is the run measured there with the session-10
+        # defaults: 256 envs x 32 steps x 560 updates, 4.59M steps per seed, 100% deterministic
+        # success on `simple` in 3 of 3 seeds, 381 s on one H200 (evaluation included).
+        learner = MAPPOConfig(**switches, minibatches=8)
         size = (
-            dict(num_envs=1024, rollout_steps=64, updates=200, updates_per_chunk=10, eval_episodes=256)
+            dict(num_envs=256, rollout_steps=32, updates=560, updates_per_chunk=20, eval_episodes=64)
             if gpu
             else {}
         )

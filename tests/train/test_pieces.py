@@ -160,6 +160,8 @@ def test_cli_errors_and_presets(tmp_path):
     assert cfg.safety == "active" and cfg.learner.topology and cfg.learner.dual_pool and cfg.learner.hierarchy
     assert cfg.learner.topo_coef == 0.25 and tc.env_overrides(cfg)["coordinator"] == "learned"
     assert tc.from_dict(tc.to_dict(cfg)) == cfg
+    gpu = tc.validate(tc.preset("ta_mappo", gpu=True))  # the measured GPU size: whole minibatches
+    assert gpu.num_envs % gpu.learner.minibatches == 0 and gpu.env_steps_per_update > cfg.env_steps_per_update
     with pytest.raises(SystemExit, match="--resume continues"):
         parse(["--resume", "runs/x", "--seeds", "2"])
     # --updates alone may come with --resume, and only to lengthen the run

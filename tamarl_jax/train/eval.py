@@ -1,6 +1,7 @@
 """Deterministic evaluation of a finished (or interrupted) run: ``make eval RUN=runs/...``.
 
     python -m tamarl_jax.train.eval runs/ta_mappo-simple-... [--episodes 100] [--video] [--stochastic]
+    python -m tamarl_jax.train.eval runs/ta_mappo-simple-... --safety monitor --env obs_noise=0.01
 
 Restores the run's latest checkpoint, runs ``--episodes`` fresh episodes per seed with the mean
 action (``--stochastic``: sampled), and writes ``eval-<checkpoint step>.json`` into the run folder:
@@ -10,11 +11,17 @@ the study's columns per seed and their mean and std. ``--video`` renders seed 0'
 Its episodes are drawn from their own key (the run's seed folded with 20000), not the one of the
 trainer's final evaluation (10000): ``make eval`` is a second, independent sample of episodes, so
 its numbers differ from ``summary.json``'s by sampling noise. Run twice, it gives the same numbers.
+
+``--safety`` and ``--env key=value`` evaluate the trained policy in a changed environment (the safety
+layer only monitoring, sensor noise, actuator faults: what a component or a robustness study asks);
+the file is then ``eval-<step>-<key>=<value>....json`` and records the overrides. The run's own
+config is not touched.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
@@ -48,12 +55,26 @@ def _episode_qpos(c: Compiled, learner_state, key, deterministic: bool) -> np.nd
 
 
 def evaluate_run(
-    run: str | Path, episodes: int = 100, video: bool = False, deterministic: bool = True
+    run: str | Path,
+    episodes: int = 100,
+    video: bool = False,
+    deterministic: bool = True,
+    safety: str | None = None,
+    env: dict[str, str] | None = None,
 ) -> dict:
     run = Path(run)
     if not (run / "config.json").exists():
         raise FileNotFoundError(f"{run} is not a run folder (no config.json)")
     cfg = tc.from_dict(json.loads((run / "config.json").read_text()))
+    overrides = {**({"safety": safety} if safety is not None else {}), **(env or {})}
+    if overrides:
+        cfg = tc.validate(
+            dataclasses.replace(
+                cfg,
+                safety=cfg.safety if safety is None else safety,
+                env={**cfg.env, **{k: str(v) for k, v in (env or {}).items()}},
+            )
+        )
     c = compiled(cfg)  # the training process's programs where this runs in it (tests, notebooks)
     with Checkpointer(run) as ckpt:
         step = ckpt.latest_step()
@@ -65,8 +86,10 @@ def evaluate_run(
     per_ep = jax.tree.map(np.asarray, ev(runner.learner, jax.random.split(key, cfg.seeds)))
     per_seed = study_metrics(episode_table_sums(per_ep), c.env.num_agents)
     out = dict(run=str(run), checkpoint_step=step, episodes=episodes, deterministic=deterministic,
-               device=str(jax.devices()[0].device_kind), metrics=summarize(per_seed))  # fmt: skip
-    write_json_atomic(run / f"eval-{step}.json", out)
+               overrides=overrides, device=str(jax.devices()[0].device_kind),
+               metrics=summarize(per_seed))  # fmt: skip
+    tag = "".join(f"-{k}={v}" for k, v in sorted(overrides.items()))
+    write_json_atomic(run / f"eval-{step}{tag}.json", out)
     if video:
         from tamarl_jax.envs import render
 
@@ -85,8 +108,17 @@ def main(argv=None) -> dict:
     ap.add_argument("--episodes", type=int, default=100, help="episodes per seed")
     ap.add_argument("--video", action="store_true", help="render seed 0's first episode to MP4")
     ap.add_argument("--stochastic", action="store_true", help="sample actions instead of the mean")
+    ap.add_argument("--safety", choices=tc.SAFETY_MODES, default=None, help="evaluate with this safety mode")
+    ap.add_argument("--env", nargs="*", default=[], metavar="KEY=VALUE", help="EnvConfig overrides")
     args = ap.parse_args(argv)
-    out = evaluate_run(args.run, args.episodes, args.video, not args.stochastic)
+    bad = [a for a in args.env if "=" not in a]
+    if bad:
+        ap.error(f"--env takes KEY=VALUE pairs, got {bad}")
+    env = dict(a.split("=", 1) for a in args.env)
+    try:
+        out = evaluate_run(args.run, args.episodes, args.video, not args.stochastic, args.safety, env)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
     for k, v in out["metrics"].items():
         print(f"{k:>16}: {v['mean']:8.2f} +- {v['std']:.2f}")
     if "video" in out:

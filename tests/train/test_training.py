@@ -149,6 +149,14 @@ def test_evaluation_of_a_saved_run(full_run):
     assert len(saved["metrics"]["succ_pct"]["per_seed"]) == TINY.seeds
     with pytest.raises(FileNotFoundError, match="not a run folder"):
         evaluate_run(run / "checkpoints")
+    # The trained policy in a changed environment: its own file, the overrides recorded, the run's
+    # config untouched; with the safety layer off nothing is counted as an intervention.
+    off = evaluate_run(run, episodes=TINY.eval_episodes, safety="off", env={"max_steps": 16})
+    assert off["overrides"] == {"safety": "off", "max_steps": 16}
+    saved = json.loads((run / f"eval-{off['checkpoint_step']}-max_steps=16-safety=off.json").read_text())
+    assert any(v > 0 for v in out["metrics"]["safint_pct"]["per_seed"])  # so that 0 below means "off"
+    assert saved["metrics"]["safint_pct"]["per_seed"] == [0.0] * TINY.seeds
+    assert tc.from_dict(json.loads((run / "config.json").read_text())) == TINY
 
 
 def test_an_untrained_deterministic_coordinator_takes_an_available_task():

@@ -34,6 +34,8 @@ ap.add_argument("--seed", type=int, default=0)
 ap.add_argument("--run", default=None, help="instrument this run's last checkpoint instead of training")
 ap.add_argument("--seed-index", type=int, default=0, help="with --run: which of its seeds")
 a = ap.parse_args()
+if a.seed_index and a.run is None:
+    ap.error("--seed-index picks a seed of a saved run: pass --run as well")
 p = tc.preset(a.algo, "simple", gpu=False)
 lo = {k: tc.parse_literal(v) for k, v in (s.split("=") for s in a.learner)}
 cfg = dataclasses.replace(
@@ -86,7 +88,7 @@ while a.run is None and time.time() - t0 < a.minutes * 60 and chunks < a.max_chu
     )
     sys.stdout.flush()
 
-ls = jax.tree.map(lambda x: x[a.seed_index if a.run is not None else 0], runner.learner)
+ls = jax.tree.map(lambda x: x[a.seed_index], runner.learner)
 B, S = a.eval_envs, env.cfg.max_steps
 reach = jnp.asarray(env.reachable)
 

@@ -66,15 +66,11 @@ def evaluate_run(
     if not (run / "config.json").exists():
         raise FileNotFoundError(f"{run} is not a run folder (no config.json)")
     cfg = tc.from_dict(json.loads((run / "config.json").read_text()))
-    overrides = {**({"safety": safety} if safety is not None else {}), **(env or {})}
+    env = dict(env or {})
+    overrides = ({} if safety is None else {"safety": safety}) | env
     if overrides:
-        cfg = tc.validate(
-            dataclasses.replace(
-                cfg,
-                safety=cfg.safety if safety is None else safety,
-                env={**cfg.env, **{k: str(v) for k, v in (env or {}).items()}},
-            )
-        )
+        strings = {**cfg.env, **{k: str(v) for k, v in env.items()}}  # TrainConfig.env holds strings
+        cfg = tc.validate(dataclasses.replace(cfg, safety=safety or cfg.safety, env=strings))
     c = compiled(cfg)  # the training process's programs where this runs in it (tests, notebooks)
     with Checkpointer(run) as ckpt:
         step = ckpt.latest_step()

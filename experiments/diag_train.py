@@ -51,6 +51,8 @@ cfg = dataclasses.replace(
 )
 if a.run is not None:
     cfg = tc.from_dict(json.loads((Path(a.run) / "config.json").read_text()))
+    if not 0 <= a.seed_index < cfg.seeds:
+        ap.error(f"--seed-index {a.seed_index}: the run has seeds 0..{cfg.seeds - 1}")
 print("config", json.dumps(tc.to_dict(cfg), default=str))
 sys.stdout.flush()
 c = Compiled(cfg)

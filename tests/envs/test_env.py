@@ -4,8 +4,9 @@ crossing (braid letter and linking change), DAG order, auto-reset, safety modes,
 Compile time dominates on a CPU, so the module compiles two programs and reuses them everywhere:
 
 - ``main``: scene ``simple`` with the safety layer in ``monitor`` mode; one jit(scan(vmap(step))) chunk of
-  ``CHUNK`` steps over ``BATCH`` environments of three kinds (random actions, a scripted IK policy, a
-  scripted crossing of arms 1 and 2), called ``CHUNKS`` times (and once more for determinism).
+  ``CHUNK`` steps over ``BATCH`` environments of three kinds (random actions, a scripted policy that
+  drives each arm along a checked path to its planned task, a scripted crossing of arms 1 and 2),
+  called ``CHUNKS`` times (and once more for determinism).
 - ``aux``: ``active`` safety, ``learned`` coordinator with stall release, a 30-step time limit, every
   randomisation hook on, ``debug`` on and contacts off (for the contact-free path): one short rollout.
 """
@@ -34,22 +35,33 @@ KINDS = np.array([RANDOM, RANDOM, RANDOM, SCRIPTED, SCRIPTED, SCRIPTED, CROSSING
 # shapes). They ramp in linearly over RAMP steps from step T0, slower than the rate limits.
 CROSS_U = {1: [0.03, -0.94, 0.97, 0.65, -0.84, -0.02], 2: [0.41, 0.3, -0.38, -0.21, 0.0, 0.0]}
 T0, RAMP = 5, 40
+# The scripted envs' assignment: arm i takes task PLAN[i] of simple (T1, T3, T7, T8), one task per
+# arm, each reachable, so that no arm has to travel between two task shapes
+PLAN = (3, 0, 1, 2)
 
 
 # --------------------------------------------------------------------------- helpers
-def ik_table(m, idx, targets, starts=6, iters=120, seed=0):
-    """[N, K, C] commands (fraction of limit) whose unloaded shape puts arm i's tip on target k.
+def approach_plan(env, plan, clear=0.01, starts=40, seed=0):
+    """[N, 2, C] via and final commands (fraction of the bend limit) for arm i and its task plan[i].
 
-    Damped least squares on the C engine's kinematics from several starts, scored by tip error plus
-    10 x static-geom penetration.
+    The final shape puts the tip on the task's target; the path straight -> via -> final (straight
+    lines in command space, the path the scripted policy drives) keeps the arm's surface ``clear``
+    from static geometry in the unloaded C-engine kinematics, except over the last 15% of the final
+    leg, where the tip comes to the casing's surface. Why: a straight command line from the start
+    shape to an IK shape often sweeps through the casing or an obstacle; the loaded arm then jams
+    there, 0.3 m short, and float rounding on the host decided whether it did (session 12).
+    Returns (commands, tip_error [N], worst_shortfall [N] in m below ``clear``).
     """
+    m, idx = env.mj_model, env.index
     d = mujoco.MjData(m)
     rng = np.random.default_rng(seed)
     n, c = idx.command_limit.shape
-    out = np.zeros((n, len(targets), c), np.float32)
-    best = np.full((n, len(targets)), np.inf)
     jac = np.zeros((3, m.nv))
+    margin0 = m.geom_margin.copy()
+    out = np.zeros((n, 2, c), np.float32)
+    tip_err, worst = np.full(n, np.inf), np.full(n, np.inf)
     for i in range(n):
+        target = idx.target_pos[env.cfg.task_targets[plan[i]]]
         acts = np.nonzero(idx.actuator_arm == i)[0]
         cmd, adr = idx.actuator_command[acts], idx.actuator_qpos_adr[acts]
         gain = idx.command_limit[i, cmd] * idx.actuator_scale[acts]
@@ -62,24 +74,54 @@ def ik_table(m, idx, targets, starts=6, iters=120, seed=0):
             mujoco.mj_comPos(m, d)
             return d.site_xpos[idx.tip_site_ids[i]].copy()
 
-        for k, target in enumerate(targets):
-            for s in range(starts):
-                u = np.zeros(c) if s == 0 else rng.uniform(-0.8, 0.8, c) * idx.command_mask[i]
-                for _ in range(iters):
-                    e = target - fk(u)
-                    mujoco.mj_jacSite(m, d, jac, None, idx.tip_site_ids[i])
-                    j = np.zeros((3, c))
-                    np.add.at(j.T, cmd, (jac[:, adr] * gain).T)
-                    u = np.clip(u + 0.5 * j.T @ np.linalg.solve(j @ j.T + 1e-3 * np.eye(3), e), -1, 1)
-                    u = u * idx.command_mask[i]
-                err = np.linalg.norm(target - fk(u))
+        def ik(goal, u, cmd=cmd, adr=adr, gain=gain, i=i):  # damped least squares
+            for _ in range(120):
+                e = goal - fk(u)
+                mujoco.mj_jacSite(m, d, jac, None, idx.tip_site_ids[i])
+                j = np.zeros((3, c))
+                np.add.at(j.T, cmd, (jac[:, adr] * gain).T)
+                u = np.clip(u + 0.5 * j.T @ np.linalg.solve(j @ j.T + 1e-3 * np.eye(3), e), -1, 1)
+                u = u * idx.command_mask[i]
+            return u, np.linalg.norm(goal - fk(u))
+
+        def shortfall(a, b, geoms=geoms):  # largest intrusion into `clear` along the line a -> b
+            worst = []
+            for lam in np.linspace(0.0, 1.0, 21):
+                fk(a + lam * (b - a))
+                m.geom_margin[geoms] = clear  # report contacts up to `clear` apart
                 mujoco.mj_collision(m, d)
-                con = d.contact
-                mine = np.isin(con.geom1[: d.ncon], geoms) | np.isin(con.geom2[: d.ncon], geoms)
-                score = err - 10 * np.minimum(con.dist[: d.ncon][mine], 0).sum()
-                if score < best[i, k]:
-                    best[i, k], out[i, k] = score, u
-    return out, best
+                m.geom_margin[:] = margin0
+                con, nc = d.contact, d.ncon
+                mine = np.isin(con.geom1[:nc], geoms) | np.isin(con.geom2[:nc], geoms)
+                worst.append(np.maximum(clear - con.dist[:nc][mine], 0).max(initial=0.0))
+            return np.array(worst)
+
+        def candidates(
+            target=target, i=i
+        ):  # (via or None, final, tip error): no via first, then approach points
+            outward = np.array([target[0], target[1], 0.0]) / np.linalg.norm(target[:2])
+            up = np.array([0.0, 0.0, 1.0])
+            for s in range(starts):
+                u0 = np.zeros(c) if s == 0 else rng.uniform(-0.8, 0.8, c) * idx.command_mask[i]
+                yield (None, *ik(target, u0))
+                for r in (0.06, 0.1, 0.15):
+                    for direction in (outward, up, (outward + up) / np.sqrt(2)):
+                        via, err = ik(target + r * direction, u0)
+                        if err < 0.01:
+                            yield (via, *ik(target, via))
+
+        for via, final, err in candidates():
+            if err > 0.01:
+                continue
+            if via is None:  # straight to the final shape
+                via, w = final, shortfall(np.zeros(c), final)[:-3].max()
+            else:
+                w = max(shortfall(np.zeros(c), via).max(), shortfall(via, final)[:-3].max())
+            if w < worst[i]:
+                worst[i], tip_err[i], out[i] = w, err, (via, final)
+            if w == 0:
+                break
+    return out, tip_err, worst
 
 
 def cross_commands(env):
@@ -117,23 +159,41 @@ def expected_crossing(env):
 # --------------------------------------------------------------------------- fixtures
 @pytest.fixture(scope="module")
 def main():
-    # The scripted IK and crossing policies command bends ("absolute"; the default is "rate")
-    env = make_env("simple", safety="monitor", command_mode="absolute")
-    table, err = ik_table(env.mj_model, env.index, env.index.target_pos)
-    assert (err[:, list(env.cfg.task_targets)][env.reachable] < 0.01).all()  # IK reaches every pair
-    table = jnp.asarray(table)
-    task_target = jnp.asarray(env.cfg.task_targets)
-    cross = jnp.asarray(cross_commands(env))
-    kinds = jnp.asarray(KINDS)
-    agents = jnp.arange(env.num_agents)
+    # The scripted and crossing policies command bends ("absolute"; the default is "rate"); the
+    # scripted envs assign by PLAN ("learned" coordinator), the others at random
+    env = make_env("simple", safety="monitor", command_mode="absolute", coordinator="learned")
+    plan, tip_err, shortfall = approach_plan(env, PLAN)
+    assert (tip_err < 0.01).all() and (shortfall < 0.005).all(), (tip_err, shortfall)  # >= 5 mm clear
+    assert np.asarray(env.reachable)[np.arange(env.num_agents), PLAN].all()
+    via, final = jnp.asarray(plan[:, 0]), jnp.asarray(plan[:, 1])
+    limit = jnp.asarray(env.index.command_limit)
+    rate = jnp.asarray(env.index.max_bend_rate * env.cfg.scene.control_dt, jnp.float32)[:, None]
+    inv_limit = jnp.where(limit > 0, 1.0 / jnp.where(limit > 0, limit, 1.0), 0.0)
+    plan_task, cross, kinds = jnp.asarray(PLAN), jnp.asarray(cross_commands(env)), jnp.asarray(KINDS)
+    nproc = jnp.asarray(env.task_arrays.num_processes)
+
+    def scripted(state):
+        """Straight lines in command space: to the via shape, then on to the final shape; hold once
+        the arm's task is done. Each step moves the largest component by the rate limit (all of
+        them proportionally), so the applied commands follow the line that approach_plan checked;
+        an arm is past the via shape when its applied commands lie on the segment via -> final."""
+        prev = state.info["prev_commands"]
+        a, b = via * limit, final * limit
+        lam = jnp.clip(
+            jnp.sum((prev - a) * (b - a), -1) / jnp.maximum(jnp.sum((b - a) ** 2, -1), 1e-12), 0, 1
+        )
+        on_leg = jnp.max(jnp.abs(a + lam[:, None] * (b - a) - prev), -1) < 1e-4
+        done = state.info["task"].process[plan_task] >= nproc[plan_task]
+        goal = jnp.where(done[:, None], prev, jnp.where(on_leg[:, None], b, a))
+        delta = goal - prev
+        scale = jnp.minimum(1.0, rate[:, 0] / jnp.maximum(jnp.max(jnp.abs(delta), -1), 1e-9))
+        return (prev + scale[:, None] * delta) * inv_limit
 
     def policy(state, key, kind):
         rand = env.sample_action(key)
-        at = state.info["task"].arm_task
-        ik = jnp.where((at >= 0)[:, None], table[agents, task_target[jnp.maximum(at, 0)]], 0.0)
         ramp = jnp.clip((state.info["step"] - T0) / RAMP, 0.0, 1.0)
-        cmd = jnp.select([kind == RANDOM, kind == SCRIPTED], [rand.commands, ik], cross * ramp)
-        return Action(commands=cmd, assign=rand.assign)
+        cmd = jnp.select([kind == RANDOM, kind == SCRIPTED], [rand.commands, scripted(state)], cross * ramp)
+        return Action(commands=cmd, assign=jnp.where(kind == SCRIPTED, plan_task, rand.assign))
 
     def chunk(state, keys):
         def body(state, step_keys):

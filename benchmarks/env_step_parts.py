@@ -12,9 +12,10 @@ drop it nor hoist it out of the loop:
 - ``step``: ``env.step`` with the safety layer active and ``env_step.FULL_HOOKS`` (the ``full`` row of
   ``env_step.py``);
 - ``physics``: the env's command path and ``substeps`` ``mjx.step`` (``env_step.physics_program``);
-- ``safety``: ``safety_filter`` alone (active): its forward kinematics of the commanded shape, second
-  topology pass, braid prediction, blame and concurrency cap;
-- ``kinematics``: ``mjx.kinematics`` alone (the safety layer's prediction runs one);
+- ``safety``: ``safety_filter`` alone (active): its forward kinematics of the commanded shape (the
+  closed-form chain of ``tamarl_jax.envs.kinematics`` since 2026-12-17; ``mjx.kinematics`` before),
+  second topology pass, braid prediction, blame and concurrency cap;
+- ``kinematics``: ``mjx.kinematics`` alone (what the safety prediction ran before the closed form);
 - ``topology``: ``topology_features`` on the current centerlines;
 - ``observe``: observations and global states (``env._observe``), noise included;
 - ``auto_reset``: drawing fresh episodes (``env._fresh``) and the tree-select of ``env.step`` over
@@ -23,7 +24,7 @@ drop it nor hoist it out of the loop:
 
 ``ms/step`` is the fastest of ``--repeats`` calls divided by ``--steps``; ``share`` = that over the
 ``step`` row's (always timed, first: its program also makes the start states). The parts
-overlap (``safety`` contains a ``kinematics`` and a ``topology``) and XLA
+overlap (``safety`` contains a ``topology``) and XLA
 fuses differently inside the whole step, so the shares need not add up to 1 - physics.
 """
 
@@ -71,7 +72,7 @@ def part_program(env, part: str, batch: int, steps: int):
             busy = ts.arm_task >= 0
             tk = env.task_arrays
             prio = jnp.where(busy, tk.priority[jnp.maximum(ts.arm_task, 0)] + 1, 0)
-            return safety_filter(cfg.safety, env.mjx_model, idx, s.data, cmd, prev, prio, st.link_radius,
+            return safety_filter(cfg.safety, idx, s.data, cmd, prev, prio, st.link_radius,
                                  s.info["word"], s.info["topology"], cfg.topology_impl)  # fmt: skip
         if part == "kinematics":
             return mjx.kinematics(env.mjx_model, s.data.replace(qpos=s.data.qpos + eps)).site_xpos

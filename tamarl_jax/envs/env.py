@@ -432,7 +432,7 @@ class MultiArmEnv:
         busy = ts.arm_task >= 0
         arm_prio = jnp.where(busy, tk.priority[jnp.maximum(ts.arm_task, 0)] + 1, 0)
         if cfg.safety.mode != "off":
-            out = safety_filter(cfg.safety, self.mjx_model, idx, state.data, cmd, prev, arm_prio,
+            out = safety_filter(cfg.safety, idx, state.data, cmd, prev, arm_prio,
                                 st.link_radius, info["word"], info["topology"],
                                 cfg.topology_impl)  # fmt: skip
             cmd, would, suppressed, waiting = out.commands, out.would_intervene, out.suppressed, out.waiting

@@ -50,7 +50,8 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
-from tamarl_jax.envs.scene import SceneIndex, centerline_mask, centerlines, commanded_qpos, tip_positions
+from tamarl_jax.envs.kinematics import chain_centerlines
+from tamarl_jax.envs.scene import SceneIndex, centerline_mask, commanded_qpos, tip_positions
 from tamarl_jax.topology import (
     BraidWord,
     TopologyFeatures,
@@ -124,15 +125,13 @@ class Prediction:
     tips: jax.Array  # [N, 3]
 
 
-def predict(
-    model: mjx.Model, index: SceneIndex, data: mjx.Data, commands: jax.Array, impl: str = "auto"
-) -> Prediction:
-    """Forward kinematics of the commanded joint targets (no dynamics), then the topology pass
-    (``impl`` as in :func:`topology_features`; the env passes its ``topology_impl``)."""
-    qpos = commanded_qpos(commands, index, data.qpos)
-    d = mjx.kinematics(model, data.replace(qpos=qpos))  # xpos and site_xpos: all centerlines need
-    feats = topology_features(centerlines(d, index), centerline_mask(index), impl=impl)
-    return Prediction(features=feats, tips=tip_positions(d, index))
+def predict(index: SceneIndex, data: mjx.Data, commands: jax.Array, impl: str = "auto") -> Prediction:
+    """Forward kinematics of the commanded joint targets (no dynamics; the arms' closed-form chain,
+    :mod:`.kinematics`), then the topology pass (``impl`` as in :func:`topology_features`; the env
+    passes its ``topology_impl``)."""
+    lines, tips = chain_centerlines(commanded_qpos(commands, index, data.qpos), index)
+    feats = topology_features(lines, centerline_mask(index), impl=impl)
+    return Prediction(features=feats, tips=tips)
 
 
 def surface_clearance(clearance: jax.Array, link_radius: jax.Array) -> jax.Array:
@@ -227,7 +226,6 @@ def _passthrough(commands: jax.Array) -> SafetyOutput:
 
 def safety_filter(
     cfg: SafetyConfig,
-    model: mjx.Model,
     index: SceneIndex,
     data: mjx.Data,
     commands: jax.Array,
@@ -253,7 +251,7 @@ def safety_filter(
     moved = jnp.any(jnp.abs(commands - prev_commands) > cfg.move_tol, axis=-1)
     cur_tips = tip_positions(data, index)
 
-    pred = predict(model, index, data, commands, impl)
+    pred = predict(index, data, commands, impl)
     reasons, new_len = _violations(cfg, pred, current, cur_tips, word, moved, below, link_radius)
     suppressed = jnp.any(reasons, axis=-1)
     if cfg.replacement == "hold":
@@ -263,7 +261,7 @@ def safety_filter(
     safe = jnp.where(suppressed[:, None], replacement, commands)
 
     if cfg.repredict:
-        pred2 = predict(model, index, data, safe, impl)
+        pred2 = predict(index, data, safe, impl)
         moved2 = moved & ~suppressed
         reasons2, _ = _violations(cfg, pred2, current, cur_tips, word, moved2, below, link_radius)
         # Every still-moving arm that the second prediction blames, whatever its priority.

@@ -333,6 +333,7 @@ class SceneIndex:
     obstacle_pos: np.ndarray  # [M, 3] nominal centres (SceneConfig obstacles' pos)
     base_pos: np.ndarray  # [N, 3]
     base_rot: np.ndarray  # [N, 3, 3] columns: inward x, tangential y, arm axis z
+    link_length: np.ndarray  # [N] m
     arm_type_names: tuple[str, ...] = struct.field(pytree_node=False, default=())
     nbody: int = struct.field(pytree_node=False, default=0)
 
@@ -420,6 +421,7 @@ def _make_index(m: mujoco.MjModel, cfg: SceneConfig) -> SceneIndex:
         obstacle_pos=np.array([ob.pos for ob in cfg.obstacles], np.float32).reshape(-1, 3),
         base_pos=np.stack([f[0] for f in frames]).astype(np.float32),
         base_rot=np.stack([f[1] for f in frames]).astype(np.float32),
+        link_length=np.array([a.link_length for a in cfg.arm_types], np.float32),
         arm_type_names=tuple(a.name for a in cfg.arm_types),
         nbody=m.nbody,
     )

@@ -40,13 +40,13 @@ def world():
         d = mjx.kinematics(mx, d0.replace(qpos=scene.commanded_qpos(commands, idx, d0.qpos)))
         return d, topology_features(scene.centerlines(d, idx), scene.centerline_mask(idx))
 
-    predict_jit = jax.jit(lambda mx, d, c: predict(mx, idx, d, c), compiler_options=FAST_COMPILE)
+    predict_jit = jax.jit(lambda d, c: predict(idx, d, c), compiler_options=FAST_COMPILE)
 
     @functools.cache
     def filt(cfg: SafetyConfig, batched: bool = False):
-        f = lambda mx, *args: safety_filter(cfg, mx, idx, *args)
+        f = lambda *args: safety_filter(cfg, idx, *args)
         if batched:  # data, commands, prev, priority, (radius shared), word, current
-            f = jax.vmap(f, in_axes=(None, 0, 0, 0, 0, None, 0, 0))
+            f = jax.vmap(f, in_axes=(0, 0, 0, 0, None, 0, 0))
         return jax.jit(f, compiler_options=FAST_COMPILE)
 
     class World:
@@ -55,7 +55,7 @@ def world():
     w = World()
     w.cfg, w.idx, w.mx, w.radius, w.settle, w.filt = cfg, idx, mx, radius, settle, filt
     w.zero = np.zeros(idx.command_limit.shape, np.float32)
-    w.gap = lambda d, c: np.asarray(surface_clearance(predict_jit(mx, d, c).features.clearance, radius))
+    w.gap = lambda d, c: np.asarray(surface_clearance(predict_jit(d, c).features.clearance, radius))
     return w
 
 
@@ -71,7 +71,7 @@ def _run(w, cfg, state_cmd, prev, cmd, priority, word=None, current=None):
     d, feats = w.settle(w.mx, state_cmd)
     word = empty_word(16) if word is None else word
     current = feats if current is None else current
-    out = w.filt(cfg)(w.mx, d, cmd, prev, jnp.asarray(priority, jnp.float32), w.radius, word, current)
+    out = w.filt(cfg)(d, cmd, prev, jnp.asarray(priority, jnp.float32), w.radius, word, current)
     return jax.device_get(out), d
 
 
@@ -251,7 +251,7 @@ def test_shapes_dtypes_and_vmap(world, collision):
     prev, cmds = stack([p for _, p, _, _ in cases]), stack([x for _, _, x, _ in cases])
     prio = jnp.asarray([p for *_, p in cases], jnp.float32)
     words = stack([empty_word(16)] * len(cases))
-    batched = jax.device_get(w.filt(ACTIVE, True)(w.mx, data, cmds, prev, prio, w.radius, words, feats))
+    batched = jax.device_get(w.filt(ACTIVE, True)(data, cmds, prev, prio, w.radius, words, feats))
     for k, single in enumerate(singles):
         row = jax.tree.map(lambda b, k=k: b[k], batched)
         jax.tree.map(lambda b, s: np.testing.assert_allclose(b, s, atol=1e-5), row, single)

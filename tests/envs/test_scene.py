@@ -284,3 +284,24 @@ def test_centerlines_from_mjx_match_c_engine(models):
             padded = got[b, i, arm.n_links :]
             np.testing.assert_allclose(padded, np.broadcast_to(want[-1], padded.shape), atol=1e-5)
             np.testing.assert_allclose(got[b, i, 0], idx.base_pos[i], atol=1e-5)
+
+
+@pytest.mark.parametrize("name", ["simple", "complex"])
+def test_closed_form_chain_kinematics_matches_the_c_engine(models, name):
+    """The safety layer's forward kinematics (envs.kinematics) against MuJoCo's, at random joint angles
+    well past the bend limits, under jit and vmap; padded links repeat the tip."""
+    from tamarl_jax.envs.kinematics import chain_centerlines
+
+    cfg, m, idx = models[name]
+    rng = np.random.default_rng(7)
+    qpos = (m.qpos0 + rng.uniform(-1.5, 1.5, (BATCH, m.nq))).astype(np.float32)
+    fk = jax.jit(jax.vmap(lambda q: chain_centerlines(q, idx)), compiler_options=FAST_COMPILE)
+    lines, tips = map(np.asarray, fk(jnp.asarray(qpos)))
+    assert lines.shape == (BATCH, cfg.num_arms, idx.max_links + 1, 3)
+    assert tips.shape == (BATCH, cfg.num_arms, 3)
+    d = mujoco.MjData(m)
+    for b in range(BATCH):
+        d.qpos[:] = qpos[b]
+        mujoco.mj_kinematics(m, d)
+        np.testing.assert_allclose(lines[b], np.asarray(scene.centerlines(d, idx)), atol=2e-6)
+        np.testing.assert_allclose(tips[b], d.site_xpos[idx.tip_site_ids], atol=2e-6)

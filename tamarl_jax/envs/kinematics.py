@@ -1,12 +1,12 @@
 """Closed-form forward kinematics of the arms' link chains, for the safety layer's prediction.
 
 Why not ``mjx.kinematics``: it walks the whole body tree level by level (one traced, vmapped level per
-tree depth: 2 x 8 hinges deep here), which made the safety prediction the costliest piece of an env
-step to trace and compile, while the prediction needs only the arms' centerlines. The chain of
-:mod:`.scene` is simple enough to write down: link 0 starts at the mount, each link's frame is its
-parent's turned by its two hinges (about local +y by the x-joint angle, then about local -x by the
-y-joint angle, MuJoCo's order for joints of one body), and the next link starts ``link_length`` along
-the turned local z. Tested against ``mjx.kinematics`` and the C engine (tests/envs/test_scene.py).
+body depth, 9 for a reacher), and it was about half of the kinematics cost of tracing an env step
+(the other half is the one inside ``mjx.step``), while the prediction needs only the arms'
+centerlines. The chain of :mod:`.scene` is simple enough to write down: link 0 starts at the mount,
+each link's frame is its parent's turned by its two hinges (about local +y by the x-joint angle, then
+about local -x by the y-joint angle, MuJoCo's order for joints of one body), and the next link starts
+``link_length`` along the turned local z. Tested against the C engine (tests/envs/test_scene.py).
 """
 
 from __future__ import annotations

@@ -11,6 +11,7 @@ Compile time dominates on a CPU, so the module compiles two programs and reuses 
   randomisation hook on, ``debug`` on and contacts off (for the contact-free path): one short rollout.
 """
 
+import copy
 import dataclasses
 import warnings
 
@@ -52,12 +53,13 @@ def approach_plan(env, plan, clear=0.01, starts=40, seed=0):
     there, 0.3 m short, and float rounding on the host decided whether it did (session 12).
     Returns (commands, tip_error [N], worst_shortfall [N] in m below ``clear``).
     """
-    m, idx = env.mj_model, env.index
+    idx = env.index
+    m = copy.copy(env.mj_model)  # its own model: the arm geoms' margins report contacts up to `clear`
+    m.geom_margin[idx.geom_ids[idx.segment_mask]] = clear
     d = mujoco.MjData(m)
     rng = np.random.default_rng(seed)
     n, c = idx.command_limit.shape
     jac = np.zeros((3, m.nv))
-    margin0 = m.geom_margin.copy()
     out = np.zeros((n, 2, c), np.float32)
     tip_err, worst = np.full(n, np.inf), np.full(n, np.inf)
     for i in range(n):
@@ -88,17 +90,14 @@ def approach_plan(env, plan, clear=0.01, starts=40, seed=0):
             worst = []
             for lam in np.linspace(0.0, 1.0, 21):
                 fk(a + lam * (b - a))
-                m.geom_margin[geoms] = clear  # report contacts up to `clear` apart
                 mujoco.mj_collision(m, d)
-                m.geom_margin[:] = margin0
                 con, nc = d.contact, d.ncon
                 mine = np.isin(con.geom1[:nc], geoms) | np.isin(con.geom2[:nc], geoms)
                 worst.append(np.maximum(clear - con.dist[:nc][mine], 0).max(initial=0.0))
             return np.array(worst)
 
-        def candidates(
-            target=target, i=i
-        ):  # (via or None, final, tip error): no via first, then approach points
+        def candidates(target=target, i=i):
+            """(via or None, final, tip error): no via point first, then approach points."""
             outward = np.array([target[0], target[1], 0.0]) / np.linalg.norm(target[:2])
             up = np.array([0.0, 0.0, 1.0])
             for s in range(starts):

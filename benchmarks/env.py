@@ -257,7 +257,7 @@ def _row_line(r: dict) -> str:
 def main(argv=None) -> dict:
     gpu = jax.default_backend() != "cpu"
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scenarios", nargs="+", default=list(scene.SCENARIO_NAMES))
+    ap.add_argument("--scenarios", nargs="+", default=list(scene.STUDY_SCENARIOS))
     ap.add_argument("--batches", type=int, nargs="+", default=[1024, 4096, 16384] if gpu else [32, 128])
     ap.add_argument("--contacts", nargs="+", default=["on", "off"], choices=["on", "off"])
     ap.add_argument("--steps", type=int, default=100 if gpu else 25, help="physics steps per timed call")

@@ -301,7 +301,7 @@ def header(args, device: str) -> dict:
 def main(argv=None) -> dict:
     gpu = jax.default_backend() != "cpu"
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scenarios", nargs="+", default=list(scene.SCENARIO_NAMES))
+    ap.add_argument("--scenarios", nargs="+", default=list(scene.STUDY_SCENARIOS))
     ap.add_argument("--batches", type=int, nargs="+", default=[1024, 4096, 16384] if gpu else [32])
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
     ap.add_argument("--steps", type=int, default=20 if gpu else 5, help="control steps per timed call")

@@ -186,20 +186,24 @@ _SCENARIOS = {
     "medium": (("reacher", "nimble") * 3, 6, 3),
     "complex": (("reacher", "nimble") * 5, 8, 5),
 }
-SCENARIO_NAMES = tuple(_SCENARIOS)
+STUDY_SCENARIOS = tuple(_SCENARIOS)  # the study's three worlds
+SCENARIO_NAMES = (*STUDY_SCENARIOS, "tiny")
 _MOUNT = {"reacher": (0.62, 0.05, 0.35), "nimble": (0.46, 0.28, 0.3)}  # radius, height, tilt
 
 
 def make_scene_config(name: str, **overrides) -> SceneConfig:
-    """The named scenario (``simple``: 4 arms / 4 targets, ``medium``: 6 / 6, ``complex``: 10 / 8).
+    """The named scenario (``simple``: 4 arms / 4 targets, ``medium``: 6 / 6, ``complex``: 10 / 8;
+    ``tiny``: 2 / 2, the test world of :func:`_tiny_scene`).
 
     Arms alternate reacher / nimble on evenly spaced azimuths; targets sit between neighbouring arms at
     alternating heights; vertical posts stand in every other gap between arms (radius 0.36) and a
     horizontal pipe crosses the gap between arms 0 and 1. ``overrides`` replace any
     :class:`SceneConfig` field.
     """
-    if name not in _SCENARIOS:
+    if name not in SCENARIO_NAMES:
         raise ValueError(f"unknown scenario {name!r}; valid names: {list(SCENARIO_NAMES)}")
+    if name == "tiny":
+        return replace(_tiny_scene(), **overrides)
     pattern, k, n_posts = _SCENARIOS[name]
     n = len(pattern)
     arm_types = tuple(ARM_TYPES[p] for p in pattern)
@@ -221,3 +225,28 @@ def make_scene_config(name: str, **overrides) -> SceneConfig:
     )
     cfg = SceneConfig(arm_types, mounts, targets, tuple(obstacles), name=name)
     return replace(cfg, **overrides)
+
+
+def _tiny_scene() -> SceneConfig:
+    """``tiny``: two short arms side by side, for the CPU tests and smoke runs; not a study scenario.
+
+    Why it exists: MJX traces an arm's body chain one level per link, so a training program's compile
+    time grows with link depth; the CPU suite's end-to-end runs compile several. Here a reacher and a
+    nimble arm keep their reach and speed but have 4 links and 1 section each (2 commands), stand
+    10 degrees apart at the same radius (bases 9.6 cm apart, both leaning in), and each has one target
+    on the far side of the other, so that reaching crosses the arms: under the exploration noise of a
+    fresh policy the safety layer acts (about 6% of arm-steps in 48-step random rollouts at a quarter
+    of the full command rate), and nothing touches at rest. No posts or pipe; arm-static contacts off
+    (the arms may pass through the casing). Each target lies on a tip position of its arm's
+    constant-curvature section (within 3 mm of the target surface).
+    """
+    short = lambda a: replace(a, n_links=4, link_length=a.reach / 4, n_sections=1)  # noqa: E731
+    az = math.radians(5.0)
+    return SceneConfig(
+        arm_types=(short(REACHER), short(NIMBLE)),
+        mounts=(Mount(az, 0.55, 0.1, 0.3), Mount(-az, 0.55, 0.1, 0.3)),
+        # reacher (at +5 deg) -> -63.5 deg, nimble (at -5 deg) -> +15.8 deg
+        targets=((math.radians(-63.5), 0.505), (math.radians(15.8), 0.305)),
+        arm_obstacle_contacts=False,
+        name="tiny",
+    )

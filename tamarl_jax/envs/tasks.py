@@ -52,6 +52,7 @@ SCENARIO_TASKS: dict[str, tuple[str, ...]] = {
     "simple": ("T1", "T3", "T7", "T8"),
     "medium": ("T1", "T3", "T4", "T5", "T7", "T8"),
     "complex": ("T1", "T2", "T3", "T4", "T5", "T6", "T7", "T8"),
+    "tiny": ("T3", "T7"),  # the two-arm test world: the two short independent tasks
 }
 
 

@@ -5,8 +5,9 @@
 
 Restores the run's latest checkpoint, runs ``--episodes`` fresh episodes per seed with the mean
 action (``--stochastic``: sampled), and writes ``eval-<checkpoint step>.json`` into the run folder:
-the study's columns per seed and their mean and std. ``--video`` renders seed 0's first episode to
-``eval-<step>.mp4`` (headless MuJoCo rendering; see :mod:`tamarl_jax.envs.render`).
+the study's columns per seed and their mean and std (``--stochastic``: ``eval-<step>-stochastic.json``,
+so that neither overwrites the other). ``--video`` renders seed 0's first episode to
+``eval-<step>.mp4`` (the same suffixes; headless MuJoCo rendering, see :mod:`tamarl_jax.envs.render`).
 
 Its episodes are drawn from their own key (the run's seed folded with 20000), not the one of the
 trainer's final evaluation (10000): ``make eval`` is a second, independent sample of episodes, so
@@ -84,7 +85,9 @@ def evaluate_run(
     out = dict(run=str(run), checkpoint_step=step, episodes=episodes, deterministic=deterministic,
                overrides=overrides, device=str(jax.devices()[0].device_kind),
                metrics=summarize(per_seed))  # fmt: skip
+    # A stochastic evaluation is its own file: it must not overwrite the deterministic one.
     tag = "".join(f"-{k}={v}" for k, v in sorted(overrides.items()))
+    tag += "" if deterministic else "-stochastic"
     write_json_atomic(run / f"eval-{step}{tag}.json", out)
     if video:
         from tamarl_jax.envs import render
@@ -92,9 +95,8 @@ def evaluate_run(
         seed0 = jax.tree.map(lambda x: x[0], runner.learner)
         qpos = _episode_qpos(c, seed0, key, deterministic)
         frames = render.render_frames(c.env.mj_model, qpos)
-        out["video"] = str(
-            render.write_video(frames, run / f"eval-{step}.mp4", fps=round(1 / c.env.cfg.scene.control_dt))
-        )
+        fps = round(1 / c.env.cfg.scene.control_dt)
+        out["video"] = str(render.write_video(frames, run / f"eval-{step}{tag}.mp4", fps=fps))
     return out
 
 

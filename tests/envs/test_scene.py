@@ -8,6 +8,7 @@ import mujoco
 import numpy as np
 import pytest
 from mujoco import mjx
+from mujoco.mjx._src import collision_driver
 
 from tamarl_jax.envs import scene
 
@@ -60,12 +61,14 @@ def simple_rollout(models):
 
 
 def test_unknown_scenario_raises_with_valid_names():
-    valid = r"valid names: \['simple', 'medium', 'complex'\]"
+    valid = r"valid names: \['simple', 'medium', 'complex', 'tiny'\]"
     with pytest.raises(ValueError, match=r"unknown scenario 'huge'; " + valid):
         scene.make_scene_config("huge")
 
 
-@pytest.mark.parametrize("name, arms, targets", [("simple", 4, 4), ("medium", 6, 6), ("complex", 10, 8)])
+@pytest.mark.parametrize(
+    "name, arms, targets", [("simple", 4, 4), ("medium", 6, 6), ("complex", 10, 8), ("tiny", 2, 2)]
+)
 def test_scenarios_compile_with_expected_sizes(models, name, arms, targets):
     cfg, m, idx = models[name]
     xml = scene.build_mjcf(cfg)
@@ -109,6 +112,9 @@ def test_centerline_mask_pads_shorter_arms(models):
 
 def test_arm_arm_pairs_are_never_contact_candidates(models):
     for name, (cfg, m, idx) in models.items():
+        if not cfg.arm_obstacle_contacts:  # tiny: no contact candidates at all
+            assert not scene.contact_geoms(cfg, m).size and not list(collision_driver.geom_pairs(m)), name
+            continue
         arm_geoms = idx.geom_ids[idx.segment_mask]
         ct, ca = m.geom_contype, m.geom_conaffinity
         for g1, g2 in itertools.combinations(arm_geoms, 2):
@@ -118,8 +124,6 @@ def test_arm_arm_pairs_are_never_contact_candidates(models):
         for g in arm_geoms:
             assert (ct[g] & ca[static]).all() and not ca[g]
         # MJX's own candidate list: one arm geom and one static geom each, minus the exclusions
-        from mujoco.mjx._src import collision_driver
-
         pairs = list(collision_driver.geom_pairs(m))
         excluded = scene.contact_exclusions(cfg)
         assert len(pairs) == len(arm_geoms) * len(static) - len(excluded) > 0
@@ -305,3 +309,30 @@ def test_closed_form_chain_kinematics_matches_the_c_engine(models, name):
         mujoco.mj_kinematics(m, d)
         np.testing.assert_allclose(lines[b], np.asarray(scene.centerlines(d, idx)), atol=2e-6)
         np.testing.assert_allclose(tips[b], d.site_xpos[idx.tip_site_ids], atol=2e-6)
+
+
+def test_tiny_targets_lie_on_their_arms_reach_and_the_arms_rest_apart(models):
+    """``tiny``'s design (scene_config._tiny_scene): each arm's target is a tip position of its one
+    constant-curvature section, across the other arm's side; straight, the arms keep clear."""
+    cfg, m, idx = models["tiny"]
+    d = mujoco.MjData(m)
+    # section commands (rad, about the mount's x and y) that put each tip on its target
+    for arm, target, cmd in ((0, 0, (0.875, 0.525)), (1, 1, (1.17, -0.315))):
+        c = np.zeros(idx.command_limit.shape, np.float32)
+        c[arm, :2] = cmd
+        d.qpos[:] = 0.0
+        d.qpos[idx.actuator_qpos_adr] = np.asarray(scene.section_commands_to_ctrl(jnp.asarray(c), idx))
+        mujoco.mj_kinematics(m, d)
+        assert np.linalg.norm(d.site_xpos[idx.tip_site_ids[arm]] - idx.target_pos[target]) < 0.005
+    azimuth = np.arctan2(idx.target_pos[:, 1], idx.target_pos[:, 0])
+    mount = np.array([mt.azimuth for mt in cfg.mounts])
+    assert (np.sign(azimuth) == -np.sign(mount)).all()  # each target on the other arm's side
+    d.qpos[:] = 0.0
+    mujoco.mj_kinematics(m, d)
+    lines = np.asarray(scene.centerlines(d, idx))
+    t = np.linspace(0, 1, 50)[:, None, None]
+    pts = [(p[:-1] + t * (p[1:] - p[:-1])).reshape(-1, 3) for p in lines]  # dense points on every link
+    gap = np.min(np.linalg.norm(pts[0][:, None] - pts[1][None], axis=-1)) - sum(
+        a.link_radius for a in cfg.arm_types
+    )
+    assert gap > 0.02, gap

@@ -132,7 +132,7 @@ def test_bad_configurations_fail_at_once_naming_the_valid_choices():
         tc.preset("mapo")
     with pytest.raises(ValueError, match="'happo' is not available yet \\(not built yet\\)"):
         tc.preset("happo")
-    with pytest.raises(ValueError, match="valid names: \\['simple', 'medium', 'complex'\\]"):
+    with pytest.raises(ValueError, match="valid names: \\['simple', 'medium', 'complex', 'tiny'\\]"):
         tc.preset("mappo", "huge")
     with pytest.raises(ValueError, match="num_envs must be >= 1"):
         tc.validate(dataclasses.replace(tc.preset("mappo", gpu=False), num_envs=0))
@@ -150,7 +150,7 @@ def test_cli_errors_and_presets(tmp_path):
     with pytest.raises(SystemExit, match="unknown algorithm 'foo'"):
         parse(["--algo", "foo"])
     with pytest.raises(SystemExit, match="unknown scenario"):
-        parse(["--algo", "mappo", "--scenario", "tiny"])
+        parse(["--algo", "mappo", "--scenario", "huge"])
     cfg, resume = parse(["--algo", "mappo", "--seeds", "2", "--env", "max_steps=50", "obs_noise=0.01"])
     assert resume is None and cfg.algo == "mappo" and cfg.seeds == 2
     assert cfg.env == {"max_steps": "50", "obs_noise": "0.01"}

@@ -23,9 +23,11 @@ from tamarl_jax.train.mappo import MAPPOConfig, make_mappo
 from tamarl_jax.train.run_dir import read_metrics
 from tamarl_jax.train.trainer import train_run
 
+# The two-arm ``tiny`` world (4-link arms): MJX compiles a step in time that grows with link depth, and
+# this file compiles training, evaluation and sharded programs.
 TINY = tc.TrainConfig(
     algo="ta_mappo",
-    scenario="simple",
+    scenario="tiny",
     seeds=2,
     num_envs=8,
     rollout_steps=8,
@@ -149,13 +151,17 @@ def test_evaluation_of_a_saved_run(full_run):
     assert len(saved["metrics"]["succ_pct"]["per_seed"]) == TINY.seeds
     with pytest.raises(FileNotFoundError, match="not a run folder"):
         evaluate_run(run / "checkpoints")
-    # The trained policy in a changed environment: its own file, the overrides recorded, the run's
-    # config untouched; with the safety layer off nothing is counted as an intervention.
-    off = evaluate_run(run, episodes=TINY.eval_episodes, safety="off", env={"max_steps": 16})
-    assert off["overrides"] == {"safety": "off", "max_steps": 16}
-    saved = json.loads((run / f"eval-{off['checkpoint_step']}-max_steps=16-safety=off.json").read_text())
-    assert any(v > 0 for v in out["metrics"]["safint_pct"]["per_seed"])  # so that 0 below means "off"
+    # The trained policy, sampling, in a changed environment: its own file (neither the overrides nor
+    # the sampling overwrite the deterministic one), the overrides recorded, the run's config
+    # untouched; with the safety layer off nothing is counted as an intervention. The same sampling
+    # policy with the layer active was stopped during training: so 0 below means "off".
+    assert any(v and v > 0 for r in read_metrics(run) for v in r.get("train/safint_pct", []))
+    off = evaluate_run(run, TINY.eval_episodes, deterministic=False, safety="off", env={"max_steps": 16})
+    assert off["overrides"] == {"safety": "off", "max_steps": 16} and not off["deterministic"]
+    name = f"eval-{off['checkpoint_step']}-max_steps=16-safety=off-stochastic.json"
+    saved = json.loads((run / name).read_text())
     assert saved["metrics"]["safint_pct"]["per_seed"] == [0.0] * TINY.seeds
+    assert json.loads((run / f"eval-{out['checkpoint_step']}.json").read_text())["deterministic"]
     assert tc.from_dict(json.loads((run / "config.json").read_text())) == TINY
 
 
@@ -166,7 +172,7 @@ def test_an_untrained_deterministic_coordinator_takes_an_available_task():
 
     from tamarl_jax.envs.coordinator import choice_mask
 
-    env = make_env("simple", coordinator="learned", safety="off", max_steps=24)
+    env = make_env("tiny", coordinator="learned", safety="off", max_steps=24)
     cfg = dataclasses.replace(TINY.learner, topology=False, dual_pool=False)
     es = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(0), 8))
     available = np.asarray(es.obs[..., env.obs_layout.slices()["available"]] > 0.5)
@@ -188,7 +194,7 @@ def test_an_untrained_deterministic_coordinator_takes_an_available_task():
 
 def test_the_critics_fit_a_fixed_batch_and_the_value_loss_falls():
     """Repeated updates on one synthetic trajectory whose returns depend on the global state."""
-    env = make_env("simple", safety="active", coordinator="learned", max_steps=24)
+    env = make_env("tiny", safety="active", coordinator="learned", max_steps=24)
     cfg = MAPPOConfig(
         topology=True,
         dual_pool=True,

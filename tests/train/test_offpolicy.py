@@ -55,21 +55,12 @@ E2E_UPDATES, E2E_ENVS, E2E_ROLLOUT, EVAL_EPISODES = 100, 8, 8, 16
 
 
 def tiny_env(coordinator: str, safety: str, **overrides):
-    """Two arms (a reacher and a nimble one, 4 links and 1 section each, so 2 commands), no
-    obstacles, two one-process tasks (each reachable by one arm), 32-step episodes."""
-    sc = make_scene_config("simple")
-    arms = tuple(
-        dataclasses.replace(a, n_links=4, link_length=a.reach / 4, n_sections=1) for a in sc.arm_types[:2]
-    )
-    scene = dataclasses.replace(
-        sc,
-        arm_types=arms,
-        mounts=sc.mounts[:2],
-        targets=((7 * math.pi / 4, 0.45), (3 * math.pi / 4, 0.45)),
-        obstacles=(),
-        arm_obstacle_contacts=False,
-        name="tiny",
-    )
+    """The ``tiny`` scenario's two arms (a reacher and a nimble one, 4 links and 1 section each, so 2
+    commands; no obstacles) on ``simple``'s first two mounts, two one-process tasks (each reachable by
+    one arm), 32-step episodes."""
+    mounts = make_scene_config("simple").mounts[:2]
+    targets = ((7 * math.pi / 4, 0.45), (3 * math.pi / 4, 0.45))
+    scene = make_scene_config("tiny", mounts=mounts, targets=targets)
     return make_env("simple", scene=scene, tasks=TaskGraph(("A", "B"), ((1,), (1,))), safety=safety,
                     coordinator=coordinator, max_steps=32, num_initial_states=8, **overrides)  # fmt: skip
 

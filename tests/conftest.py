@@ -1,6 +1,14 @@
 """Test-session setup: XLA flags before jax starts, and JAX's persistent compilation cache.
 
-``import tamarl_jax`` first: it sets the CPU XLA flag that MJX rollouts need on small CPUs. The
+The suite is compile-bound (tiny batches, a few steps each), so the tests compile with XLA's CPU
+backend at optimisation level 0 unless ``XLA_FLAGS`` already chooses one: on the 2-core VM a
+``tiny`` environment step then compiled in 26 s instead of 44 s and ran 3x slower (0.029 s against
+0.009 s a call), and the whole suite took 40 instead of 50 CPU-minutes (2026-12-17). Set here, in the
+environment, the flag also reaches the subprocesses (the sharded run, the notebook kernels). The
+off-policy end-to-end runs execute for minutes and their margins were measured with default
+compiles: they compile at level 3 explicitly (``tests/train/test_offpolicy.py``).
+
+``import tamarl_jax`` next: it adds the CPU XLA flag that MJX rollouts need on small CPUs. The
 compilation cache lives in the repo's ignored ``.cache/jax`` (the Makefile sets the same path),
 so a second ``make test`` skips most compiles.
 """
@@ -8,7 +16,10 @@ so a second ``make test`` skips most compiles.
 import os
 from pathlib import Path
 
-import tamarl_jax  # noqa: F401  (sets XLA flags before jax starts)
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
+
+import tamarl_jax  # noqa: E402, F401  (sets XLA flags before jax starts)
 
 _CACHE = Path(__file__).resolve().parents[1] / ".cache" / "jax"
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_CACHE))

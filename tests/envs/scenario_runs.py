@@ -2,7 +2,8 @@
 
 Compile time dominates on a CPU (15-30 s per program), so each scenario compiles two programs once per
 session: ``jit(vmap(reset))`` and one ``jit(scan(vmap(step)))`` of random actions, with tiny batches,
-short time limits (so that every environment truncates inside the rollout) and LLVM optimisation off.
+short time limits (so that every environment truncates inside the rollout); like the whole suite, they
+compile with LLVM optimisation off (tests/conftest.py).
 
 - ``medium_run``: ``medium``, ``topology`` coordinator, safety ``monitor``, ``obstacle_jitter`` 2 cm,
   ``max_steps`` 12, 4 environments, 14 steps. The initial states are edited on the host before the
@@ -24,7 +25,6 @@ import numpy as np
 from tamarl_jax.envs import Action, make_env
 from tamarl_jax.envs import coordinator as co
 
-FAST_COMPILE = {"xla_backend_optimization_level": 0}  # tiny programs: compile time dominates
 MEDIUM_BATCH, MEDIUM_STEPS, MEDIUM_MAX_STEPS = 4, 14, 12
 COMPLEX_BATCH, COMPLEX_STEPS, COMPLEX_MAX_STEPS = 2, 8, 6
 PUSH = 0.025  # m: how deep env 1's obstacle is moved into the arm link
@@ -77,7 +77,7 @@ def _rollout(env, s0, key, steps, hold):
     def run(s, k):
         return jax.lax.scan(body, s, jax.random.split(k, steps))
 
-    state, rec = jax.jit(run, compiler_options=FAST_COMPILE)(s0, key)
+    state, rec = jax.jit(run)(s0, key)
     return jax.device_get(state), jax.device_get(rec)
 
 
@@ -104,7 +104,7 @@ def push_obstacle_into_arm(env, qpos, push=PUSH):
 def build_medium_run():
     env = make_env("medium", coordinator="topology", safety="monitor", obstacle_jitter=0.02,
                    max_steps=MEDIUM_MAX_STEPS, num_initial_states=4)  # fmt: skip
-    reset = jax.jit(jax.vmap(env.reset), compiler_options=FAST_COMPILE)
+    reset = jax.jit(jax.vmap(env.reset))
     s0 = jax.device_get(reset(jax.random.split(jax.random.key(11), MEDIUM_BATCH)))
     again = jax.device_get(reset(jax.random.split(jax.random.key(12), MEDIUM_BATCH)))
 
@@ -133,7 +133,7 @@ def build_medium_run():
 
 def build_complex_run():
     env = make_env("complex", max_steps=COMPLEX_MAX_STEPS, num_initial_states=4)
-    reset = jax.jit(jax.vmap(env.reset), compiler_options=FAST_COMPILE)
+    reset = jax.jit(jax.vmap(env.reset))
     s0 = jax.device_get(reset(jax.random.split(jax.random.key(21), COMPLEX_BATCH)))
     hold = np.zeros(COMPLEX_BATCH, bool)
     state, rec = _rollout(env, s0, jax.random.key(22), COMPLEX_STEPS, hold)

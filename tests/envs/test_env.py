@@ -7,8 +7,9 @@ Compile time dominates on a CPU, so the module compiles two programs and reuses 
   ``CHUNK`` steps over ``BATCH`` environments of three kinds (random actions, a scripted policy that
   drives each arm along a checked path to its planned task, a scripted crossing of arms 1 and 2),
   called ``CHUNKS`` times (and once more for determinism).
-- ``aux``: ``active`` safety, ``learned`` coordinator with stall release, a 30-step time limit, every
-  randomisation hook on, ``debug`` on and contacts off (for the contact-free path): one short rollout.
+- ``aux``: the two-arm ``tiny`` scene (no obstacles: the contact-free path), ``active`` safety,
+  ``learned`` coordinator with stall release, a 30-step time limit, every randomisation hook on and
+  ``debug`` on: one short rollout.
 """
 
 import copy
@@ -26,7 +27,6 @@ from tamarl_jax.envs import Action, EnvState, NonFiniteError, check_finite, make
 from tamarl_jax.envs import coordinator as co
 from tamarl_jax.envs.rewards import METRICS
 
-FAST_COMPILE = {"xla_backend_optimization_level": 0}  # tiny programs: compile time dominates (as test_scene)
 BATCH, CHUNK, CHUNKS = 8, 75, 4
 RANDOM, SCRIPTED, CROSSING = 0, 1, 2
 KINDS = np.array([RANDOM, RANDOM, RANDOM, SCRIPTED, SCRIPTED, SCRIPTED, CROSSING, CROSSING])
@@ -225,8 +225,8 @@ def main():
 
         return jax.lax.scan(body, state, keys)
 
-    reset = jax.jit(jax.vmap(env.reset), compiler_options=FAST_COMPILE)
-    run = jax.jit(chunk, compiler_options=FAST_COMPILE)
+    reset = jax.jit(jax.vmap(env.reset))
+    run = jax.jit(chunk)
     s0 = reset(jax.random.split(jax.random.key(0), BATCH))
     keys = jax.random.split(jax.random.key(1), CHUNKS * CHUNK * BATCH).reshape(CHUNKS, CHUNK, BATCH)
     state, recs = s0, []
@@ -240,7 +240,7 @@ def main():
 @pytest.fixture(scope="module")
 def aux():
     env = make_env(
-        "simple",
+        "tiny",
         safety="active",
         coordinator="learned",
         max_steps=30,
@@ -250,7 +250,6 @@ def aux():
         obs_noise=0.01,
         debug=True,
         stall_release_steps=6,
-        scene=dict(arm_obstacle_contacts=False),
     )
     n_steps = 36
 
@@ -280,13 +279,11 @@ def aux():
 
         return jax.lax.scan(body, state, keys)
 
-    s0 = jax.jit(jax.vmap(env.reset), compiler_options=FAST_COMPILE)(
-        jax.random.split(jax.random.key(5), BATCH)
-    )
+    s0 = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(5), BATCH))
     # Poison one environment's velocities: its observations go non-finite (check_finite, debug report).
     s0 = s0.replace(data=s0.data.replace(qvel=s0.data.qvel.at[BATCH - 1].set(jnp.nan)))
     keys = jax.random.split(jax.random.key(6), n_steps * BATCH).reshape(n_steps, BATCH)
-    run = jax.jit(rollout, compiler_options=FAST_COMPILE)
+    run = jax.jit(rollout)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         state, (rec, before) = jax.device_get(run(s0, keys))
@@ -595,7 +592,7 @@ def test_learned_assignment_in_env(aux):
 )
 def test_reset_other_scenarios_and_coordinators(name, coordinator):
     env = make_env(name, coordinator=coordinator, safety="off", num_initial_states=4)
-    s = jax.jit(jax.vmap(env.reset), compiler_options=FAST_COMPILE)(jax.random.split(jax.random.key(3), 2))
+    s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(3), 2))
     n = env.num_agents
     chex.assert_shape(s.obs, (2, n, env.obs_size_padded))
     chex.assert_shape(s.global_state, (2, n, env.global_state_size_padded))
@@ -625,7 +622,7 @@ def test_mount_frame_observations_are_the_world_ones_rotated():
     out = {}
     for frame in ("world", "mount"):
         env = make_env("simple", safety="off", num_initial_states=4, obs_frame=frame)
-        out[frame] = jax.jit(jax.vmap(env.reset), compiler_options=FAST_COMPILE)(keys)
+        out[frame] = jax.jit(jax.vmap(env.reset))(keys)
     sl = env.obs_layout.slices()
     world, mount = np.asarray(out["world"].obs), np.asarray(out["mount"].obs)
     rot, base = env.index.base_rot, env.index.base_pos  # [N, 3, 3] columns: mount axes in world

@@ -19,8 +19,6 @@ from tamarl_jax.envs import scene
 from tamarl_jax.envs.safety import REASONS, SafetyConfig, predict, safety_filter, surface_clearance
 from tamarl_jax.topology import TopologyFeatures, append_letters, empty_word, topology_features
 
-# Tiny programs: XLA's compile time dominates, so compile without LLVM optimisation (as test_scene).
-FAST_COMPILE = {"xla_backend_optimization_level": 0}
 # A generic braid axis: at angle 0 the tips of arms 1 and 3 share x = 0 (a non-generic projection).
 ACTIVE = SafetyConfig(mode="active", braid_axis_angle=0.3)
 CLEARANCE, LINKING, WRITHE, BRAID = range(len(REASONS))
@@ -34,20 +32,20 @@ def world():
     radius = jnp.asarray([a.link_radius for a in cfg.arm_types], jnp.float32)
     d0 = mjx.make_data(mx)
 
-    @functools.partial(jax.jit, compiler_options=FAST_COMPILE)
+    @jax.jit
     def settle(mx, commands):
         """The data and topology of the configuration that ``commands`` settle to (no load)."""
         d = mjx.kinematics(mx, d0.replace(qpos=scene.commanded_qpos(commands, idx, d0.qpos)))
         return d, topology_features(scene.centerlines(d, idx), scene.centerline_mask(idx))
 
-    predict_jit = jax.jit(lambda d, c: predict(idx, d, c), compiler_options=FAST_COMPILE)
+    predict_jit = jax.jit(lambda d, c: predict(idx, d, c))
 
     @functools.cache
     def filt(cfg: SafetyConfig, batched: bool = False):
         f = lambda *args: safety_filter(cfg, idx, *args)
         if batched:  # data, commands, prev, priority, (radius shared), word, current
             f = jax.vmap(f, in_axes=(0, 0, 0, 0, None, 0, 0))
-        return jax.jit(f, compiler_options=FAST_COMPILE)
+        return jax.jit(f)
 
     class World:
         pass

@@ -14,9 +14,6 @@ from tamarl_jax.envs import scene
 
 BATCH = 8
 STEPS = 60
-# Test rollouts are tiny, so XLA's compile time dominates: compile with LLVM optimisation off (about
-# half the compile time of the default level; results agree to float32 rounding).
-FAST_COMPILE = {"xla_backend_optimization_level": 0}
 
 
 @pytest.fixture(scope="module")
@@ -56,7 +53,7 @@ def simple_rollout(models):
 
         return jax.lax.scan(body, d0, None, length=STEPS)[0]
 
-    d = jax.jit(rollout, compiler_options=FAST_COMPILE)(ctrl_of(jnp.asarray(cmd)))
+    d = jax.jit(rollout)(ctrl_of(jnp.asarray(cmd)))
     return cfg, m, idx, cmd, jax.device_get(d)
 
 
@@ -271,7 +268,7 @@ def test_centerlines_from_mjx_match_c_engine(models):
         d = mjx.kinematics(mx, mjx.make_data(mx).replace(qpos=q))
         return scene.centerlines(d, idx)
 
-    got = np.asarray(jax.jit(jax.vmap(lines), compiler_options=FAST_COMPILE)(jnp.asarray(qpos)))
+    got = np.asarray(jax.jit(jax.vmap(lines))(jnp.asarray(qpos)))
     assert got.shape == (BATCH, 10, idx.max_links + 1, 3)
     d = mujoco.MjData(m)
     for b in range(BATCH):
@@ -299,7 +296,7 @@ def test_closed_form_chain_kinematics_matches_the_c_engine(models, name):
     cfg, m, idx = models[name]
     rng = np.random.default_rng(7)
     qpos = (m.qpos0 + rng.uniform(-1.5, 1.5, (BATCH, m.nq))).astype(np.float32)
-    fk = jax.jit(jax.vmap(lambda q: chain_centerlines(q, idx)), compiler_options=FAST_COMPILE)
+    fk = jax.jit(jax.vmap(lambda q: chain_centerlines(q, idx)))
     lines, tips = map(np.asarray, fk(jnp.asarray(qpos)))
     assert lines.shape == (BATCH, cfg.num_arms, idx.max_links + 1, 3)
     assert tips.shape == (BATCH, cfg.num_arms, 3)

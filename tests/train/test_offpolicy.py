@@ -786,11 +786,16 @@ def _world_groups(world: str) -> dict:
 _COMPILE = threading.Lock()
 
 
+# XLA's default CPU optimisation level: the suite compiles at level 0 (tests/conftest.py), but these
+# runs execute for a minute or more (3x slower at level 0) and their margins were measured at level 3.
+OPTIMISED = {"xla_backend_optimization_level": 3}
+
+
 def _compiled(lowered):
     """One XLA compile at a time: a compile already keeps both cores of the CPU VM busy (two at once
     took 2.4x as long as one), while training runs beside another world's compile."""
     with _COMPILE:
-        return lowered.compile()
+        return lowered.compile(compiler_options=OPTIMISED)
 
 
 def run_world(world: str, env) -> dict:

@@ -17,7 +17,7 @@ from tamarl_jax.train.trainer import SUM_KEYS, chunk_record
 
 
 def test_coordinator_entropy_per_decision_is_reported():
-    env = make_env("simple", safety="off", coordinator="learned", max_steps=24)
+    env = make_env("tiny", safety="off", coordinator="learned", max_steps=24)  # two tasks, two arms
     cfg = MAPPOConfig(
         hierarchy=True,
         epochs=1,

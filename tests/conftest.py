@@ -3,7 +3,8 @@
 The suite is compile-bound (tiny batches, a few steps each), so the tests compile with XLA's CPU
 backend at optimisation level 0 unless ``XLA_FLAGS`` already chooses one: on the 2-core VM a
 ``tiny`` environment step then compiled in 26 s instead of 44 s and ran 3x slower (0.029 s against
-0.009 s a call), and the whole suite took 40 instead of 50 CPU-minutes (2026-12-17). Set here, in the
+0.009 s a call), and test_training's tiny ``train_run`` took 131 instead of 193 CPU-seconds (measured
+back to back, 2026-12-17; the VM's speed drifts too much to compare whole-suite runs). Set here, in the
 environment, the flag also reaches the subprocesses (the sharded run, the notebook kernels). The
 off-policy end-to-end runs execute for minutes and their margins were measured with default
 compiles: they compile at level 3 explicitly (``tests/train/test_offpolicy.py``).

@@ -6,8 +6,8 @@ backend at optimisation level 0 unless ``XLA_FLAGS`` already chooses one: on the
 0.009 s a call), and test_training's tiny ``train_run`` took 131 instead of 193 CPU-seconds (measured
 back to back, 2026-12-17; the VM's speed drifts too much to compare whole-suite runs). Set here, in the
 environment, the flag also reaches the subprocesses (the sharded run, the notebook kernels). The
-off-policy end-to-end runs execute for minutes and their margins were measured with default
-compiles: they compile at level 3 explicitly (``tests/train/test_offpolicy.py``).
+off-policy end-to-end runs and the JaxMARL learning check execute for half a minute or more: they
+compile at level 1 explicitly (``tests/train/compile_levels.py``, where the measurements are).
 
 ``import tamarl_jax`` next: it adds the CPU XLA flag that MJX rollouts need on small CPUs. The
 compilation cache lives in the repo's ignored ``.cache/jax`` (the Makefile sets the same path),

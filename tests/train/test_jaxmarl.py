@@ -22,6 +22,8 @@ from tamarl_jax.train.evaluate import make_evaluate
 from tamarl_jax.train.loop import episode_sums, make_train
 from tamarl_jax.train.mappo import MAPPOConfig, make_mappo
 
+from .compile_levels import EXECUTION_BOUND
+
 BATCH, STEPS = 4, 60  # two full 26-step episodes and the start of a third
 DT = 0.1  # MPE's integration step: new position = old position + old velocity * dt
 
@@ -48,7 +50,7 @@ def rollout(env):
 
         return s0, jax.lax.scan(body, s0, jax.random.split(k_act, STEPS))
 
-    s0, (last, (traj, sums)) = jax.jit(run)(jax.random.key(0))
+    s0, (last, (traj, sums)) = jax.jit(run, compiler_options=EXECUTION_BOUND)(jax.random.key(0))
     return jax.device_get(dict(s0=s0, last=last, traj=traj, sums=sums))
 
 
@@ -164,7 +166,7 @@ def test_tiny_mappo_on_simple_spread_beats_its_untrained_policy(env):
     learner = make_mappo(TINY, env, num_envs=NUM_ENVS)
     loop = make_train(env, learner, num_envs=NUM_ENVS, rollout_steps=ROLLOUT)
     keys = jax.random.split(jax.random.key(0), SEEDS)
-    runner, m = jax.jit(jax.vmap(lambda k: loop.train(k, UPDATES)))(keys)
+    runner, m = jax.jit(jax.vmap(lambda k: loop.train(k, UPDATES)), compiler_options=EXECUTION_BOUND)(keys)
     m = jax.device_get(m)
     assert (m["episodes"] > 0).all() and not m["nonfinite"].any()
     ret = m["episode_return"] / m["episodes"]  # [S, U]: training episodes' team return per update
@@ -174,7 +176,9 @@ def test_tiny_mappo_on_simple_spread_beats_its_untrained_policy(env):
     assert (trained - untrained > 6.0).all(), (untrained, trained)
     # evaluate.py through the adapter: one scan of cfg.max_steps sees every episode end exactly once,
     # and the trained (sampling) policy returns what it returned in training, better than untrained.
-    evaluate = jax.jit(jax.vmap(make_evaluate(env, learner, EPISODES, deterministic=False)))
+    evaluate = jax.jit(
+        jax.vmap(make_evaluate(env, learner, EPISODES, deterministic=False)), compiler_options=EXECUTION_BOUND
+    )
     out = jax.device_get(evaluate(runner.learner, keys))
     assert out["ended"].all() and (out["steps"] == env.cfg.max_steps).all()
     assert (out["episode_return"].mean(-1) - untrained > 6.0).all(), out["episode_return"].mean(-1)

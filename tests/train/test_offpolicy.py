@@ -42,6 +42,8 @@ from tamarl_jax.train.masac import MASACConfig, build_masac
 from tamarl_jax.train.networks import MLP, kernel_initializer
 from tamarl_jax.train.trainer import make_learner
 
+from .compile_levels import EXECUTION_BOUND
+
 # Small learners for the pieces; the end-to-end runs use E2E (learning rates raised to 1e-3 for a run
 # of 100 updates, small networks; every other field is the default).
 SMALL = dict(network="S", actor_hidden=(16, 16), critic_hidden=(16, 16), batch_size=16, gradient_steps=2,
@@ -786,16 +788,12 @@ def _world_groups(world: str) -> dict:
 _COMPILE = threading.Lock()
 
 
-# XLA's default CPU optimisation level: the suite compiles at level 0 (tests/conftest.py), but these
-# runs execute for a minute or more (3x slower at level 0) and their margins were measured at level 3.
-OPTIMISED = {"xla_backend_optimization_level": 3}
-
-
 def _compiled(lowered):
     """One XLA compile at a time: a compile already keeps both cores of the CPU VM busy (two at once
-    took 2.4x as long as one), while training runs beside another world's compile."""
+    took 2.4x as long as one), while training runs beside another world's compile. These runs execute
+    for a minute or more: level 1, not the suite's 0 (:mod:`.compile_levels`)."""
     with _COMPILE:
-        return lowered.compile(compiler_options=OPTIMISED)
+        return lowered.compile(compiler_options=EXECUTION_BOUND)
 
 
 def run_world(world: str, env) -> dict:

@@ -1,0 +1,13 @@
+"""XLA CPU optimisation level for the few test programs that execute for long.
+
+The suite compiles at level 0 (``tests/conftest.py``): most of its programs run for seconds, and level
+0 compiles them fastest. The off-policy end-to-end worlds and the JaxMARL learning check execute for
+tens of seconds to minutes, three times slower at level 0; level 1 compiles faster than the default
+level 3 and runs as fast. Measured on the AMD EPYC 2-core VM (2026-12-22), each alone with a cold
+cache: the two off-policy worlds took 340 s at level 1 against 391 s at level 3 with bit-identical
+results (every return, margin and ``at_bound`` fraction equal), test_jaxmarl.py 52 s against 68 s at
+level 0; test_training's tiny ``train_run``, compile-bound, took 125 s at level 1 against 93 s at
+level 0, so it stays at 0.
+"""
+
+EXECUTION_BOUND = {"xla_backend_optimization_level": 1}

@@ -243,9 +243,11 @@ class MultiArmEnv:
             mujoco.mj_forward(m, d)
             datas.append(mjx.put_data(m, d))
             cmds.append(u)
-        # Stacked on the host and put on the device once: jnp.stack per leaf would compile one XLA
-        # program per leaf shape (about 40, 3.6 s of a 12 s make_env on a 2-core CPU).
-        self.cache_data = jax.device_put(jax.tree.map(lambda *x: np.stack(x), *datas))
+        # Fetched in one transfer, stacked on the host and put on the device once: jnp.stack per leaf
+        # would compile one XLA program per leaf shape (about 40, 3.6 s of a 12 s make_env on a 2-core
+        # CPU), and np.stack on device arrays would fetch them one by one.
+        host = jax.device_get(datas)
+        self.cache_data = jax.device_put(jax.tree.map(lambda *x: np.stack(x), *host))
         self.cache_commands = jnp.asarray(np.stack(cmds))
         mask = centerline_mask(idx)
         topo = jax.jit(

@@ -117,7 +117,12 @@ class MAPPOConfig:
     pool_capacity: int = 16384
     pool_mix: float = 0.25  # fraction of the cost critic's loss taken on pool samples
     pool_threshold: float = 0.5  # a transition is topology-critical when its cost exceeds this
-    pool_batch: int = 4096  # pool samples per minibatch of the cost critic
+    # Pool samples per minibatch of the cost critic. None: as many as the minibatch has cost-critic rows
+    # (steps x environments x arms), e.g. 4096 for the GPU preset on `simple` and 256 for the CPU one.
+    # The pool's share of the loss is set by pool_mix, not by this count, which only sets the noise of
+    # its estimate and the cost: a fixed 4096 was 16x the CPU preset's minibatch and 75% of its update
+    # time (benchmarks/RESULTS.md, "TA-MAPPO's update on a CPU"). Runs before 2026-12-22 used 4096.
+    pool_batch: int | None = None
     # --- TA component 4: hierarchical control
     hierarchy: bool = False
     coord_entropy_coef: float = 0.01
@@ -136,6 +141,8 @@ class MAPPOConfig:
             raise ValueError(f"pool_mix must be in [0, 1), got {self.pool_mix}")
         if self.dual_pool and not self.topology:
             raise ValueError("dual_pool feeds the topological cost critic: it needs topology=True")
+        if self.pool_batch is not None and self.pool_batch < 1:
+            raise ValueError(f"pool_batch must be >= 1 or None, got {self.pool_batch}")
 
 
 @struct.dataclass
@@ -397,6 +404,7 @@ def make_mappo(cfg: MAPPOConfig, env: MultiArmEnv, num_envs: int, data_shards: i
         t_len, e = traj["reward"].shape[:2]
         local = e // data_shards
         mb = local // cfg.minibatches
+        pool_rows = cfg.pool_batch if cfg.pool_batch is not None else t_len * data_shards * mb * n
 
         def loss_fn(params, batch, pool_batch, pool_ok):
             actor_p, critic_p = params
@@ -471,7 +479,7 @@ def make_mappo(cfg: MAPPOConfig, env: MultiArmEnv, num_envs: int, data_shards: i
                 i, kp = inp
                 batch = jax.tree.map(lambda x: take(x, i), data)
                 if cfg.dual_pool:
-                    pool_batch, pool_ok = buf.sample(pool, kp, cfg.pool_batch)
+                    pool_batch, pool_ok = buf.sample(pool, kp, pool_rows)
                 else:
                     pool_batch, pool_ok = None, None
                 (ga, gc), stats = grad_fn((actor.params, critic.params), batch, pool_batch, pool_ok)

@@ -142,6 +142,8 @@ def test_bad_configurations_fail_at_once_naming_the_valid_choices():
         tc.validate(dataclasses.replace(tc.preset("mappo", gpu=False), env={"coordinator": "greedy"}))
     with pytest.raises(ValueError, match="dual_pool .* needs topology"):
         MAPPOConfig(dual_pool=True, topology=False)
+    with pytest.raises(ValueError, match="pool_batch must be >= 1 or None"):
+        MAPPOConfig(pool_batch=0)
     with pytest.raises(ValueError, match="unknown MAPPOConfig field"):
         mappo_config(learning_rate=1.0)
 

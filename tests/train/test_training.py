@@ -16,7 +16,9 @@ import numpy as np
 import pytest
 
 from tamarl_jax.envs.env import make_env
+from tamarl_jax.train import buffer
 from tamarl_jax.train import config as tc
+from tamarl_jax.train.buffer import sample
 from tamarl_jax.train.checkpoint import Checkpointer
 from tamarl_jax.train.eval import evaluate_run
 from tamarl_jax.train.mappo import MAPPOConfig, make_mappo
@@ -192,8 +194,17 @@ def test_an_untrained_deterministic_coordinator_takes_an_available_task():
             assert (assign[available.any(-1)] == -1).any()
 
 
-def test_the_critics_fit_a_fixed_batch_and_the_value_loss_falls():
-    """Repeated updates on one synthetic trajectory whose returns depend on the global state."""
+def test_the_critics_fit_a_fixed_batch_and_the_value_loss_falls(monkeypatch):
+    """Repeated updates on one synthetic trajectory whose returns depend on the global state. The pool
+    batch is left at its default: as many pool rows per minibatch as the minibatch has cost-critic
+    rows (steps x environments x arms), which a spy on the pool's sampler checks."""
+    drawn = []
+
+    def spy(pool, key, batch_size):
+        drawn.append(batch_size)
+        return sample(pool, key, batch_size)
+
+    monkeypatch.setattr(buffer, "sample", spy)
     env = make_env("tiny", safety="active", coordinator="learned", max_steps=24)
     cfg = MAPPOConfig(
         topology=True,
@@ -206,7 +217,6 @@ def test_the_critics_fit_a_fixed_batch_and_the_value_loss_falls():
         actor_hidden=(32, 32),
         critic_hidden=(64, 64),
         pool_capacity=64,
-        pool_batch=16,
     )
     e, t_len, n = 4, 6, env.num_agents
     learner = make_mappo(cfg, env, num_envs=e)
@@ -241,6 +251,7 @@ def test_the_critics_fit_a_fixed_batch_and_the_value_loss_falls():
     v, c = np.array(losses).T
     assert v[-1] < 0.5 * v[0] and c[-1] < 0.5 * c[0], losses
     assert int(state.pool.size) > 0  # costs above the threshold reached the critical pool
+    assert drawn and set(drawn) == {t_len * e * n}  # one minibatch: every environment
 
 
 SHARDED = textwrap.dedent(

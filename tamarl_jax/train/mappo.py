@@ -120,8 +120,9 @@ class MAPPOConfig:
     # Pool samples per minibatch of the cost critic. None: as many as the minibatch has cost-critic rows
     # (steps x environments x arms), e.g. 4096 for the GPU preset on `simple` and 256 for the CPU one.
     # The pool's share of the loss is set by pool_mix, not by this count, which only sets the noise of
-    # its estimate and the cost: a fixed 4096 was 16x the CPU preset's minibatch and 75% of its update
-    # time (benchmarks/RESULTS.md, "TA-MAPPO's update on a CPU"). Runs before 2026-12-22 used 4096.
+    # its estimate and the cost: a fixed 4096, 16x the CPU preset's minibatch, made its update take 8.7 s
+    # instead of 1.5 s (benchmarks/RESULTS.md, "TA-MAPPO's update on a CPU"). Runs before 2026-12-22
+    # used 4096.
     pool_batch: int | None = None
     # --- TA component 4: hierarchical control
     hierarchy: bool = False

@@ -3,18 +3,19 @@ rest and from the pose at its other allowed target? IK commands (tests/envs/test
 Phase 1 (steps 0-99): arm i commanded to target a; phase 2 (100-299): to target b. Other arms at rest (0).
 """
 
+import os
 import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, "tests/envs")
-from test_env import FAST_COMPILE, ik_table
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _ik import FAST_COMPILE, ik_table
 
 from tamarl_jax.envs import Action, make_env
 
-env = make_env("simple", safety="monitor")
+env = make_env("simple", safety="monitor", command_mode="absolute")  # IK shapes, not rates
 table, err = ik_table(env.mj_model, env.index, env.index.target_pos)
 tt = list(env.cfg.task_targets)
 names = env.cfg.tasks.names

@@ -16,8 +16,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, "tests/envs")
-from test_env import FAST_COMPILE, ik_table
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _ik import FAST_COMPILE, ik_table
 
 from tamarl_jax.envs import Action, make_env
 from tamarl_jax.envs import coordinator as co
@@ -140,8 +140,13 @@ def summarize(name, env, r):
             )
 
 
+def make_env_abs(**kw):
+    """The policy commands bends (IK shapes), not rates: the env's default became "rate" in session 10."""
+    return make_env("simple", command_mode="absolute", **kw)
+
+
 if __name__ == "__main__":
-    e0 = make_env("simple", safety="monitor")
+    e0 = make_env_abs(safety="monitor")
     print("arm types", e0.agent_types)
     print("reachable [arm, task]", e0.cfg.tasks.names, "\n", np.asarray(e0.reachable).astype(int))
     print(
@@ -156,15 +161,13 @@ if __name__ == "__main__":
     sig = [float(x) for x in sys.argv[3].split(",")] if len(sys.argv) > 3 else [0.0]
     envs = dict(
         gm=lambda: e0,
-        ga=lambda: make_env("simple", safety="active"),
-        la=lambda: make_env("simple", safety="active", coordinator="learned"),
-        lm=lambda: make_env("simple", safety="monitor", coordinator="learned"),
+        ga=lambda: make_env_abs(safety="active"),
+        la=lambda: make_env_abs(safety="active", coordinator="learned"),
+        lm=lambda: make_env_abs(safety="monitor", coordinator="learned"),
         # the learned coordinator with conflicts going to the nearest arm (EnvConfig.learned_conflicts)
-        lan=lambda: make_env("simple", safety="active", coordinator="learned", learned_conflicts="nearest"),
+        lan=lambda: make_env_abs(safety="active", coordinator="learned", learned_conflicts="nearest"),
         # ... to the arm that completed the task's previous process, else by index
-        lac=lambda: make_env(
-            "simple", safety="active", coordinator="learned", learned_conflicts="continuity"
-        ),
+        lac=lambda: make_env_abs(safety="active", coordinator="learned", learned_conflicts="continuity"),
     )
     for w in which:
         env = envs[w]()

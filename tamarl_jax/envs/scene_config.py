@@ -12,7 +12,7 @@ Two arm types (heterogeneous agents): ``reacher``, 8 links x 8.5 cm (0.68 m reac
 (servo time constant ~0.13 s, command rate 1.5 rad/s), mounted low and far out; ``nimble``, 7 links x
 6.2 cm (0.43 m), 3 sections, quick (~0.05 s, 3 rad/s), mounted on pedestals closer in. Every target of
 the named scenarios is reachable (tip within 1 cm, unloaded commanded shape, no static geom cut) by at
-least two arms (simple, medium: the two beside it; complex: 2 to 4);
+least two arms (simple, medium: the two beside it; complex: 2 to 4; simple_arc: 2 to 4);
 ``benchmarks/env_physics_probe.py --reach`` prints the table (a local search: rerun with more
 ``--starts`` before calling a target unreachable).
 
@@ -187,13 +187,15 @@ _SCENARIOS = {
     "complex": (("reacher", "nimble") * 5, 8, 5),
 }
 STUDY_SCENARIOS = tuple(_SCENARIOS)  # the study's three worlds
-SCENARIO_NAMES = (*STUDY_SCENARIOS, "tiny")
+# simple_arc: simple's arms, targets and tasks on one side of the casing (overlapping reach)
+SCENARIO_NAMES = (*STUDY_SCENARIOS, "simple_arc", "tiny")
 _MOUNT = {"reacher": (0.62, 0.05, 0.35), "nimble": (0.46, 0.28, 0.3)}  # radius, height, tilt
 
 
 def make_scene_config(name: str, **overrides) -> SceneConfig:
     """The named scenario (``simple``: 4 arms / 4 targets, ``medium``: 6 / 6, ``complex``: 10 / 8;
-    ``tiny``: 2 / 2, the test world of :func:`_tiny_scene`).
+    ``simple_arc``: 4 / 4 with overlapping reach, :func:`_simple_arc_scene`; ``tiny``: 2 / 2, the
+    test world of :func:`_tiny_scene`).
 
     Arms alternate reacher / nimble on evenly spaced azimuths; targets sit between neighbouring arms at
     alternating heights; vertical posts stand in every other gap between arms (radius 0.36) and a
@@ -204,6 +206,8 @@ def make_scene_config(name: str, **overrides) -> SceneConfig:
         raise ValueError(f"unknown scenario {name!r}; valid names: {list(SCENARIO_NAMES)}")
     if name == "tiny":
         return replace(_tiny_scene(), **overrides)
+    if name == "simple_arc":
+        return replace(_simple_arc_scene(), **overrides)
     pattern, k, n_posts = _SCENARIOS[name]
     n = len(pattern)
     arm_types = tuple(ARM_TYPES[p] for p in pattern)
@@ -225,6 +229,32 @@ def make_scene_config(name: str, **overrides) -> SceneConfig:
     )
     cfg = SceneConfig(arm_types, mounts, targets, tuple(obstacles), name=name)
     return replace(cfg, **overrides)
+
+
+def _simple_arc_scene() -> SceneConfig:
+    """``simple_arc``: ``simple``'s four arms and four targets packed on one side of the casing.
+
+    Why it exists: in ``simple`` every target is in reach of only the two arms beside it, so every
+    feasible assignment keeps the arms' ring order and nothing a coordinator or policy decides can
+    entangle them (Ent.(%) is 0 for every learner there; experiments/README.md). Here the arm bases
+    stand 45 degrees apart (-67.5 to 67.5, same types, radii, heights and tilts as ``simple``) and the
+    targets sit at -45, -15, 15 and 45 degrees (heights alternating as in ``simple``), so the middle
+    arms reach three or four targets and an arm can be sent past its neighbour (arms per target 3, 3,
+    3, 2 in ``env.reachable`` and in unloaded IK: ``experiments/layout_probe.py``). Posts stand in the
+    first and last gap; no pipe. Not one of the study's scenes: it is the 4-arm world in which
+    "lower entanglement on simple" can be measured at all.
+    """
+    base = make_scene_config("simple")
+    arm_deg = (-67.5, -22.5, 22.5, 67.5)
+    mounts = tuple(
+        Mount(math.radians(a), *_MOUNT[t.name]) for a, t in zip(arm_deg, base.arm_types, strict=True)
+    )
+    targets = tuple((math.radians(a), h) for a, h in ((-45, 0.3), (-15, 0.45), (15, 0.3), (45, 0.45)))
+    posts = []
+    for j in (0, 2):
+        az = math.radians((arm_deg[j] + arm_deg[j + 1]) / 2)
+        posts.append(Obstacle("capsule", (0.36 * math.cos(az), 0.36 * math.sin(az), 0.25), (0.025, 0.25)))
+    return replace(base, mounts=mounts, targets=targets, obstacles=tuple(posts), name="simple_arc")
 
 
 def _tiny_scene() -> SceneConfig:

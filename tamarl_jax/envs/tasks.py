@@ -50,6 +50,7 @@ STUDY_DURATIONS: dict[str, tuple[int, ...]] = {
 DEFAULT_EDGES: tuple[tuple[str, str], ...] = (("T3", "T1"), ("T3", "T5"), ("T7", "T8"), ("T7", "T4"))
 SCENARIO_TASKS: dict[str, tuple[str, ...]] = {
     "simple": ("T1", "T3", "T7", "T8"),
+    "simple_arc": ("T1", "T3", "T7", "T8"),  # simple's tasks in the overlapping-reach layout
     "medium": ("T1", "T3", "T4", "T5", "T7", "T8"),
     "complex": ("T1", "T2", "T3", "T4", "T5", "T6", "T7", "T8"),
     "tiny": ("T3", "T7"),  # the two-arm test world: the two short independent tasks

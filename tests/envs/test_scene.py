@@ -58,13 +58,14 @@ def simple_rollout(models):
 
 
 def test_unknown_scenario_raises_with_valid_names():
-    valid = r"valid names: \['simple', 'medium', 'complex', 'tiny'\]"
+    valid = r"valid names: \['simple', 'medium', 'complex', 'simple_arc', 'tiny'\]"
     with pytest.raises(ValueError, match=r"unknown scenario 'huge'; " + valid):
         scene.make_scene_config("huge")
 
 
 @pytest.mark.parametrize(
-    "name, arms, targets", [("simple", 4, 4), ("medium", 6, 6), ("complex", 10, 8), ("tiny", 2, 2)]
+    "name, arms, targets",
+    [("simple", 4, 4), ("medium", 6, 6), ("complex", 10, 8), ("simple_arc", 4, 4), ("tiny", 2, 2)],
 )
 def test_scenarios_compile_with_expected_sizes(models, name, arms, targets):
     cfg, m, idx = models[name]
@@ -87,6 +88,41 @@ def test_scenarios_compile_with_expected_sizes(models, name, arms, targets):
         assert (idx.actuator_arm == i).sum() == 2 * n
     np.testing.assert_allclose(m.site_pos[idx.target_site_ids], idx.target_pos, atol=1e-6)
     np.testing.assert_allclose(m.opt.timestep * cfg.substeps, cfg.control_dt)
+
+
+def _order_breaking_assignments(env) -> int:
+    """How many complete assignments (arm -> distinct task, each within ``env.reachable``) send some arm
+    past a neighbour: the targets, read in the arms' ring order (base azimuth), are not in cyclic
+    azimuth order. Only such assignments can braid arms around the casing."""
+    reach = np.asarray(env.reachable)
+    n, t = reach.shape
+    assert n <= t, "complete assignments need a task for every arm"
+    ring = np.argsort([m.azimuth % (2 * np.pi) for m in env.cfg.scene.mounts])
+    tgt = env.index.target_pos[np.asarray(env.cfg.task_targets)]
+    task_az = np.arctan2(tgt[:, 1], tgt[:, 0]) % (2 * np.pi)
+    count = 0
+    for tasks in itertools.permutations(range(t), n):
+        if not reach[np.arange(n), tasks].all():
+            continue
+        az = task_az[np.asarray(tasks)[ring]]
+        steps = np.diff(np.append(az, az[0])) % (2 * np.pi)  # ccw turn from each to the next
+        count += not np.isclose(steps.sum(), 2 * np.pi)  # cyclic order kept iff the turns sum to 2 pi
+    return count
+
+
+def test_simple_arc_lets_arms_pass_their_neighbours_where_simple_cannot():
+    """Why simple_arc exists (scene_config._simple_arc_scene): in simple every feasible assignment keeps
+    the ring order, so no coordinator or policy can entangle the arms; in simple_arc some do not."""
+    from tamarl_jax.envs import make_env
+
+    simple = make_env("simple", num_initial_states=1)
+    arc = make_env("simple_arc", num_initial_states=1)
+    assert np.asarray(simple.reachable).sum(0).tolist() == [2, 2, 2, 2]
+    assert _order_breaking_assignments(simple) == 0
+    assert np.asarray(arc.reachable).sum(0).tolist() == [3, 3, 3, 2]
+    assert _order_breaking_assignments(arc) > 0
+    assert arc.cfg.tasks.names == simple.cfg.tasks.names  # same tasks, arms and arm types
+    assert [a.name for a in arc.cfg.scene.arm_types] == [a.name for a in simple.cfg.scene.arm_types]
 
 
 def test_arm_types_differ_in_reach_segments_and_speed():

@@ -17,7 +17,8 @@ coordinator, a scripted policy: every busy arm drives straight (rate-limited by 
 shape of its task's target, every free arm back to the straight pose, plus Gaussian command noise
 ``--sigma``; safety in ``monitor`` mode (``--safety active``: commands replaced, as for the TA
 learners). Over ``--batch`` environments for ``--steps`` control steps (episodes auto-reset) it
-reports Ent.(%) with the share of each criterion, the largest |Lk|, the reduced braid length,
+reports Ent.(%) with the share of each criterion (and of each arm pair over the |Lk| bound), the
+largest |Lk|, the share of steps each arm is assigned, the reduced braid length,
 collisions and would-be interventions per arm-step, tasks completed per finished episode and
 success. A scripted policy is not a learner: the numbers say what the
 coordinator's assignments alone do to the arms in each world.
@@ -69,6 +70,8 @@ def rollout(env, table, sigma, batch, steps, key):
             collisions=new.metrics["collisions"],
             interventions=new.metrics["interventions"],
             max_lk=lk,
+            linking=jnp.abs(new.info["topology"].linking),
+            busy=new.info["task"].arm_task >= 0,
             max_writhe=wr,
             braid=jax.vmap(word_length)(new.info["word"]),
             end=new.done | new.truncated,
@@ -90,13 +93,19 @@ def summarize(env, rec):
     n = env.num_agents
     lk, wr, br = rec["max_lk"], rec["max_writhe"], rec["braid"]
     end = rec["end"]
+    over = rec["linking"] > lk_b  # [steps, batch, N, N]
+    pairs = {
+        f"{i}-{j}": round(100 * float(over[..., i, j].mean()), 2) for i in range(n) for j in range(i + 1, n)
+    }
     return dict(
         ent_pct=round(100 * float(rec["entangled"].mean()), 2),
         ent_by_linking_pct=round(100 * float((lk > lk_b).mean()), 2),
+        linking_over_bound_pct_by_pair={k: v for k, v in pairs.items() if v > 0},
         ent_by_writhe_pct=round(100 * float((wr > wr_b).mean()), 2),
         ent_by_braid_pct=round(100 * float((br > br_b).mean()), 2),
         max_abs_lk_q50_q99_max=[round(float(q), 3) for q in np.quantile(lk, [0.5, 0.99, 1.0])],
         braid_len_mean_max=[round(float(br.mean()), 2), int(br.max())],
+        busy_pct_by_arm=[round(100 * float(rec["busy"][..., i].mean()), 1) for i in range(n)],
         collision_pct_arm_steps=round(100 * float(rec["collisions"].mean()) / n, 2),
         intervention_pct_arm_steps=round(100 * float(rec["interventions"].mean()) / n, 2),
         episodes=int(end.sum()),

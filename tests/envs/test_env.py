@@ -701,7 +701,11 @@ def test_debug_reports_nonfinite_inside_jit(aux):
 @pytest.mark.parametrize(
     "args, kwargs, message",
     [
-        (("huge",), {}, r"unknown scenario 'huge'; valid names: \['simple', 'medium', 'complex', 'tiny'\]"),
+        (
+            ("huge",),
+            {},
+            r"unknown scenario 'huge'; valid names: \['simple', 'medium', 'complex', 'simple_arc', 'tiny'\]",
+        ),
         (("simple",), dict(speed=2), r"unknown EnvConfig field\(s\) \['speed'\]"),
         (("simple",), dict(tasks="complex"), "8 tasks but the scene only 4 targets"),
         (("simple",), dict(arm_priority=(0, 1, 2)), "3 entries but the scene 4 arms"),

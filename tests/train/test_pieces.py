@@ -132,7 +132,8 @@ def test_bad_configurations_fail_at_once_naming_the_valid_choices():
         tc.preset("mapo")
     with pytest.raises(ValueError, match="'happo' is not available yet \\(not built yet\\)"):
         tc.preset("happo")
-    with pytest.raises(ValueError, match="valid names: \\['simple', 'medium', 'complex', 'tiny'\\]"):
+    valid = "valid names: \\['simple', 'medium', 'complex', 'simple_arc', 'tiny'\\]"
+    with pytest.raises(ValueError, match=valid):
         tc.preset("mappo", "huge")
     with pytest.raises(ValueError, match="num_envs must be >= 1"):
         tc.validate(dataclasses.replace(tc.preset("mappo", gpu=False), num_envs=0))

@@ -12,7 +12,7 @@ Two arm types (heterogeneous agents): ``reacher``, 8 links x 8.5 cm (0.68 m reac
 (servo time constant ~0.13 s, command rate 1.5 rad/s), mounted low and far out; ``nimble``, 7 links x
 6.2 cm (0.43 m), 3 sections, quick (~0.05 s, 3 rad/s), mounted on pedestals closer in. Every target of
 the named scenarios is reachable (tip within 1 cm, unloaded commanded shape, no static geom cut) by at
-least two arms (simple, medium: the two beside it; complex: 2 to 4; simple_arc: 2 to 4);
+least two arms (simple, medium: the two beside it; complex: 2 to 4; simple_arc: 2 to 3);
 ``benchmarks/env_physics_probe.py --reach`` prints the table (a local search: rerun with more
 ``--starts`` before calling a target unreachable).
 

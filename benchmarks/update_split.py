@@ -6,7 +6,8 @@
 For each algorithm, the preset of ``simple`` for this device (or ``--gpu``/``--cpu``) with the
 ``--learner`` overrides, seed-vmapped as the trainer runs it, it times two programs:
 
-- ``rollout``: ``rollout_steps`` steps of the learner's ``act`` / ``record`` and ``env.step``;
+- ``rollout``: the training loop's own rollout (``TrainLoop.rollout``: ``rollout_steps`` steps of the
+  learner's ``act`` / ``record`` and ``env.step``, with the episode statistics);
 - ``update``: the learner's ``update`` on that trajectory (epochs x minibatches of SGD for MAPPO,
   gradient steps for the off-policy learners).
 
@@ -45,17 +46,11 @@ def _time(fn, *args, repeats: int):
 def measure(algo: str, gpu: bool | None, learner_overrides: dict, repeats: int) -> dict:
     cfg = tc.preset(algo, "simple", gpu=gpu)
     cfg = dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, **learner_overrides))
-    env, learner, loop, _ = build(cfg)
+    _, learner, loop, _ = build(cfg)
 
     def rollout(runner):
-        ls = runner.learner
-
-        def step(es, k):
-            a, extras = learner.act(ls, es, k)
-            nxt = jax.vmap(env.step)(es, a)
-            return nxt, learner.record(ls, es, a, extras, nxt)
-
-        return jax.lax.scan(step, runner.env, jax.random.split(runner.key, loop.rollout_steps))
+        last_env, traj, _ = loop.rollout(runner.learner, runner.env, runner.key)
+        return last_env, traj
 
     def update(runner, last_env, traj):
         return learner.update(runner.learner, traj, last_env, runner.key)

@@ -111,23 +111,27 @@ class TrainLoop:
             self.learner.init(k_learner), env_state, k_run, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32)
         )
 
-    def _update(self, runner: Runner, _):
+    def rollout(self, learner_state, env_state, key):
+        """``rollout_steps`` steps of the learner's ``act`` / ``record`` and the vmapped ``env.step``
+        (``lax.scan``): returns (last env state, trajectory, per-step episode statistics)."""
         env, learner, n = self.env, self.learner, self.env.num_agents
-        key, k_roll, k_update = jax.random.split(runner.key, 3)
-        ls = runner.learner
 
-        def step(carry, k):
-            es = carry
-            action, extras = learner.act(ls, es, k)
+        def step(es, k):
+            action, extras = learner.act(learner_state, es, k)
             nxt = jax.vmap(env.step)(es, action)
-            tr = learner.record(ls, es, action, extras, nxt)
+            tr = learner.record(learner_state, es, action, extras, nxt)
             stats = episode_sums(nxt, n)
             stats["team_reward"] = jnp.mean(nxt.team_reward)
             stats["nonfinite"] = jnp.sum(nxt.metrics["nonfinite"])
             return nxt, (tr, stats)
 
-        es, (traj, stats) = jax.lax.scan(step, runner.env, jax.random.split(k_roll, self.rollout_steps))
-        ls, learn_metrics = learner.update(ls, traj, es, k_update)
+        es, (traj, stats) = jax.lax.scan(step, env_state, jax.random.split(key, self.rollout_steps))
+        return es, traj, stats
+
+    def _update(self, runner: Runner, _):
+        key, k_roll, k_update = jax.random.split(runner.key, 3)
+        es, traj, stats = self.rollout(runner.learner, runner.env, k_roll)
+        ls, learn_metrics = self.learner.update(runner.learner, traj, es, k_update)
         sums = {k: jnp.sum(v) for k, v in stats.items() if k != "team_reward"}
         metrics = {**sums, "team_reward_per_step": jnp.mean(stats["team_reward"]), **learn_metrics}
         runner = Runner(ls, es, key, runner.updates + 1, runner.env_steps + self.env_steps_per_update)

@@ -5,7 +5,7 @@
 - :mod:`.env`: :func:`make_env`, :class:`MultiArmEnv`, :class:`Action`, :class:`EnvState`.
 - :mod:`.coordinator`: assignment of ready processes to free arms; :mod:`.rewards`: rewards, flags and
   metrics; :mod:`.observations`: observation layouts and NaN checks; :mod:`.safety`: the safety layer;
-  :mod:`.render`: headless rendering.
+  :mod:`.render`: headless rendering; :mod:`.arm_ik`: host-side tip IK for scripted policies.
 
 The names below are imported lazily (PEP 562), so that ``from tamarl_jax.envs import render`` can
 still set ``MUJOCO_GL`` before anything imports mujoco.

@@ -25,6 +25,7 @@ import pytest
 
 from tamarl_jax.envs import Action, EnvState, NonFiniteError, check_finite, make_env, make_env_config
 from tamarl_jax.envs import coordinator as co
+from tamarl_jax.envs.arm_ik import ArmIK
 from tamarl_jax.envs.rewards import METRICS
 
 BATCH, CHUNK, CHUNKS = 8, 75, 4
@@ -59,34 +60,15 @@ def approach_plan(env, plan, clear=0.01, starts=40, seed=0):
     d = mujoco.MjData(m)
     rng = np.random.default_rng(seed)
     n, c = idx.command_limit.shape
-    jac = np.zeros((3, m.nv))
     out = np.zeros((n, 2, c), np.float32)
     tip_err, worst = np.full(n, np.inf), np.full(n, np.inf)
     for i in range(n):
         target = idx.target_pos[env.cfg.task_targets[plan[i]]]
-        acts = np.nonzero(idx.actuator_arm == i)[0]
-        cmd, adr = idx.actuator_command[acts], idx.actuator_qpos_adr[acts]
-        gain = idx.command_limit[i, cmd] * idx.actuator_scale[acts]
+        arm = ArmIK(m, d, idx, i)  # tip kinematics and damped least-squares IK on this model copy
+        fk, ik = arm.fk, arm.ik
         geoms = idx.geom_ids[i][idx.segment_mask[i]]
 
-        def fk(u, cmd=cmd, adr=adr, gain=gain, i=i):
-            d.qpos[:] = m.qpos0
-            d.qpos[adr] = u[cmd] * gain
-            mujoco.mj_kinematics(m, d)
-            mujoco.mj_comPos(m, d)
-            return d.site_xpos[idx.tip_site_ids[i]].copy()
-
-        def ik(goal, u, cmd=cmd, adr=adr, gain=gain, i=i):  # damped least squares
-            for _ in range(120):
-                e = goal - fk(u)
-                mujoco.mj_jacSite(m, d, jac, None, idx.tip_site_ids[i])
-                j = np.zeros((3, c))
-                np.add.at(j.T, cmd, (jac[:, adr] * gain).T)
-                u = np.clip(u + 0.5 * j.T @ np.linalg.solve(j @ j.T + 1e-3 * np.eye(3), e), -1, 1)
-                u = u * idx.command_mask[i]
-            return u, np.linalg.norm(goal - fk(u))
-
-        def shortfall(a, b, geoms=geoms):  # largest intrusion into `clear` along the line a -> b
+        def shortfall(a, b, geoms=geoms, fk=fk):  # largest intrusion into `clear` along the line a -> b
             worst = []
             for lam in np.linspace(0.0, 1.0, 21):
                 fk(a + lam * (b - a))
@@ -96,7 +78,7 @@ def approach_plan(env, plan, clear=0.01, starts=40, seed=0):
                 worst.append(np.maximum(clear - con.dist[:nc][mine], 0).max(initial=0.0))
             return np.array(worst)
 
-        def candidates(target=target, i=i):
+        def candidates(target=target, i=i, ik=ik):
             """(via or None, final, tip error): no via point first, then approach points."""
             outward = np.array([target[0], target[1], 0.0]) / np.linalg.norm(target[:2])
             up = np.array([0.0, 0.0, 1.0])

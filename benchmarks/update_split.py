@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import time
 
 # isort: off
@@ -28,6 +27,7 @@ import tamarl_jax  # noqa: F401  (sets the XLA CPU flag; must come before jax)
 import jax
 
 from tamarl_jax.train import config as tc
+from tamarl_jax.train.run_dir import write_json_atomic
 from tamarl_jax.train.trainer import build, seed_keys
 
 
@@ -95,8 +95,7 @@ def main(argv=None):
         ov = ",".join(f"{k}={v}" for k, v in r["overrides"].items()) or "-"
         print(f"{r['algo']:10} {ov:24} {shape:>20} {r['rollout_s']:10.3f} {r['update_s']:9.3f} {share:8.0f}%")
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(rows, f, indent=1)
+        write_json_atomic(args.json, rows, indent=1)  # a killed run leaves no half-written file
     return rows
 
 

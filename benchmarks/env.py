@@ -5,7 +5,9 @@
 
 For every scenario, arm-obstacle contacts on and off, and batch size B it times
 
-- ``mjx``: ``jit(scan(vmap(mjx.step)))`` over B environments for ``--steps`` physics steps (float32, the
+- ``mjx``: ``jit(scan(vmap(physics.step)))`` over B environments for ``--steps`` physics steps (the
+  env's physics step: ``mjx.step`` with the scene's ``solver_loop``, unrolled by default; ``--sweep
+  solver_loop=while`` times stock ``mjx.step``) (float32, the
   device jax runs on); ``compile s`` is the time from tracing to an executable (trace + lower + XLA
   compile), with JAX's persistent compilation cache off unless ``--cache``;
 - ``c-rollout``: the same model, initial state (``qpos0``, at rest) and controls stepped by MuJoCo's C
@@ -52,7 +54,7 @@ import numpy as np
 from _cli import parse_overrides
 from mujoco import mjx, rollout
 
-from tamarl_jax.envs import scene
+from tamarl_jax.envs import physics, scene
 
 COLUMNS = (
     ("scenario", 8), ("options", 24), ("contacts", 8), ("batch", 6), ("engine", 9), ("compile s", 9),
@@ -68,8 +70,8 @@ def _commands(index: scene.SceneIndex, batch: int, seed: int) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- MJX
-def lower_mjx(model: mujoco.MjModel, batch: int, steps: int):
-    """(lowered jit(scan(vmap(mjx.step))) for [B] environments, its batched initial-data maker, lower s)."""
+def lower_mjx(model: mujoco.MjModel, batch: int, steps: int, solver_loop: str = "unrolled"):
+    """(lowered jit(scan(vmap(physics.step))) for [B] environments, its batched data maker, lower s)."""
     mx = mjx.put_model(model)
 
     def make(ctrl):
@@ -77,7 +79,7 @@ def lower_mjx(model: mujoco.MjModel, batch: int, steps: int):
 
     def run(d):
         def body(d, _):
-            return jax.vmap(mjx.step, in_axes=(None, 0))(mx, d), None
+            return jax.vmap(physics.step, in_axes=(None, 0, None))(mx, d, solver_loop), None
 
         return jax.lax.scan(body, d, None, length=steps)[0]
 
@@ -294,14 +296,14 @@ def main(argv=None) -> dict:
         flush=True,
     )
 
-    cases = []  # (scenario, options label, contacts, batch, model, index)
+    cases = []  # (scenario, options label, contacts, batch, model, index, solver loop)
     for name in args.scenarios:
         for label, opts in sweep.items():
             for c in args.contacts:
                 opts_all = {**args.overrides, **opts}
                 cfg = scene.make_scene_config(name, arm_obstacle_contacts=c == "on", **opts_all)
                 model, index = scene.build_model(cfg)
-                cases += [(name, label, c, b, model, index) for b in args.batches]
+                cases += [(name, label, c, b, model, index, cfg.solver_loop) for b in args.batches]
 
     compiled = {}  # (scenario, options, contacts, batch) -> (executable, data maker, compile s)
     if "mjx" in args.engines and args.compile_workers > 1:  # all compiles first, several at a time
@@ -309,8 +311,9 @@ def main(argv=None) -> dict:
         print(f"# compiling {len(cases)} MJX programs, {args.compile_workers} at a time", file=sys.stderr)
         with concurrent.futures.ThreadPoolExecutor(args.compile_workers) as pool:
             futures = {}
-            for name, label, c, b, model, _ in cases:
-                lowered, make, lower_s = lower_mjx(model, b, args.steps)  # tracing holds the GIL: serial
+            for name, label, c, b, model, _, loop in cases:
+                # tracing holds the GIL: serial
+                lowered, make, lower_s = lower_mjx(model, b, args.steps, loop)
                 futures[name, label, c, b] = (pool.submit(_compile, lowered, lower_s), make)
             for key, (fut, make) in futures.items():
                 exe, secs = fut.result()
@@ -319,7 +322,7 @@ def main(argv=None) -> dict:
 
     print(" ".join(f"{name:>{w}}" for name, w in COLUMNS), flush=True)
     rows = []
-    for name, label, c, b, model, index in cases:
+    for name, label, c, b, model, index, loop in cases:
         ctrl = _commands(index, b, args.seed)
         base = dict(scenario=name, options=label, contacts=c, batch=b, steps=args.steps, nv=model.nv,
                     nu=model.nu, device=device)  # fmt: skip
@@ -336,7 +339,7 @@ def main(argv=None) -> dict:
         if "mjx" in args.engines:
             key = (name, label, c, b)
             if key not in compiled:  # one at a time: compile right before timing
-                lowered, make, lower_s = lower_mjx(model, b, args.steps)
+                lowered, make, lower_s = lower_mjx(model, b, args.steps, loop)
                 exe, secs = _compile(lowered, lower_s)
                 compiled[key] = (exe, make, secs)
             exe, make, comp = compiled[key]

@@ -15,8 +15,8 @@ For every scenario and batch size B it compiles and times these programs, each a
 - ``safety_off``: ``env.step``, safety layer ``off``;
 - ``physics``: only the env's physics on the same model, batch and initial states: per control step the
   env's command path (random commands, clip, rate limit, section commands to ctrl) and ``substeps``
-  ``mjx.step``s in a ``fori_loop``, as in ``env.step``; no topology, safety, tasks, rewards,
-  observations or auto-reset;
+  physics steps (``envs.physics.step``) in a ``fori_loop``, as in ``env.step``; no topology, safety,
+  tasks, rewards, observations or auto-reset;
 - ``topology``: the topology pass alone, ``topology_features`` on the env's centerlines
   ([B, N, S + 1, 3], those of the reset states, shifted by a step-dependent offset so that XLA cannot
   hoist the pass out of the loop), once per control step: "control steps/s" is then passes per second.
@@ -64,9 +64,8 @@ import numpy as np
 from _cli import parse_overrides
 from env import OtherCPU, _cpu_name, _loadavg
 from jax import lax
-from mujoco import mjx
 
-from tamarl_jax.envs import make_env, scene
+from tamarl_jax.envs import make_env, physics, scene
 from tamarl_jax.topology import topology_features
 
 VARIANTS = ("full", "monitor", "safety_off", "physics", "topology")
@@ -125,7 +124,7 @@ def env_program(env, batch: int, steps: int):
 
 
 def physics_program(env, batch: int, steps: int):
-    """The env's command path and ``substeps`` mjx.step per control step; carry (data, prev commands)."""
+    """The env's command path and ``substeps`` physics steps per control step; carry (data, prev commands)."""
     idx, mx, substeps = env.index, env.mjx_model, env.cfg.scene.substeps
     limit = jnp.asarray(idx.command_limit)
     rate = jnp.asarray(idx.max_bend_rate * env.cfg.scene.control_dt, jnp.float32)[:, None]
@@ -134,7 +133,8 @@ def physics_program(env, batch: int, steps: int):
         want = jnp.clip(env.sample_action(k).commands, -1.0, 1.0) * limit
         cmd = prev + jnp.clip(want - prev, -rate, rate)
         d = d.replace(ctrl=scene.section_commands_to_ctrl(cmd, idx))
-        return lax.fori_loop(0, substeps, lambda _, x: mjx.step(mx, x), d), cmd
+        loop = env.cfg.scene.solver_loop
+        return lax.fori_loop(0, substeps, lambda _, x: physics.step(mx, x, loop), d), cmd
 
     def run(carry, key):
         k_next, k_steps = jax.random.split(key)

@@ -14,7 +14,8 @@ One control step (``scene.control_dt``, 50 ms by default):
    step from the previous applied commands. Faulty arms (actuator fault hook, drawn per episode) are
    scaled by ``fault_gain`` (in ``"rate"`` mode their per-step change); then the safety layer
    (:func:`~.safety.safety_filter`, skipped when its mode is ``off``) with the current topology.
-3. ``ctrl`` from the section commands; ``scene.substeps`` ``mjx.step``s in a ``lax.fori_loop``.
+3. ``ctrl`` from the section commands; ``scene.substeps`` physics steps (:func:`~.physics.step`:
+   ``mjx.step`` with the solver's iterations unrolled, ``scene.solver_loop``) in a ``lax.fori_loop``.
 4. Positions: after ``mjx.step`` the kinematics (``xpos``, ``site_xpos``) and contacts belong to the
    qpos *before* the last integration, i.e. they lag ``qpos`` by one physics step (10 ms of a 50 ms
    control step). We use them as they are (consistent with each other and with ``data.contact``) and
@@ -60,7 +61,7 @@ from jax import lax
 from mujoco import mjx
 
 from tamarl_jax.envs import coordinator as co
-from tamarl_jax.envs import observations
+from tamarl_jax.envs import observations, physics
 from tamarl_jax.envs.config import EnvConfig, make_env_config
 from tamarl_jax.envs.observations import NonFiniteError, check_finite, report_nonfinite
 from tamarl_jax.envs.rewards import (
@@ -445,7 +446,8 @@ class MultiArmEnv:
 
         # ---- physics
         data = state.data.replace(ctrl=section_commands_to_ctrl(cmd, idx))
-        data = lax.fori_loop(0, cfg.scene.substeps, lambda _, d: mjx.step(self.mjx_model, d), data)
+        loop = cfg.scene.solver_loop
+        data = lax.fori_loop(0, cfg.scene.substeps, lambda _, d: physics.step(self.mjx_model, d, loop), data)
         if cfg.refresh_kinematics:
             data = mjx.kinematics(self.mjx_model, data)
 

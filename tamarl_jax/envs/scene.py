@@ -49,6 +49,8 @@ on the 2-core CPU (batch 32, physics steps/s; numbers moved by ~10% with machine
 - Solver CG, 3 iterations: complex 2.5k (Newton, 1 iteration) -> 3.3k steps/s, simple 8.1k -> 10.4k;
   Newton forms and factors an nv x nv Hessian (nv = 150 in complex). CG-3 matched converged Newton's
   penetrations (max 11 mm under rate-limited pushing into the casing; Newton-1: 17 mm, CG-1: 73 mm).
+- The solver's iterations run unrolled rather than in MJX's while loop (``solver_loop``, :mod:`.physics`):
+  the same computation (bit-identical on CPU), 1.96M against 1.21M physics steps/s on one H100.
 - Euler, 10 ms step (the smallest step for MuJoCo's default 20 ms contact time constant), 5 substeps
   per 50 ms control step; joint damping integrated implicitly (``eulerdamp``; +15% when off, but then
   the heavily damped short links are near the explicit stability limit); armature keeps the short

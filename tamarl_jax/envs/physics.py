@@ -1,0 +1,97 @@
+"""One MJX physics step, with the constraint solver's iterations unrolled (``solver_loop="unrolled"``).
+
+Why: MJX's CG/Newton solver (``mujoco.mjx._src.solver.solve``) runs its ``iterations`` in a
+``lax.while_loop`` that stops on a tolerance. Under ``vmap`` that loop runs until the slowest
+environment of the batch is done, masking the others, so a batch of thousands pays the full
+``iterations`` at (almost) every step anyway; and on a GPU every trip of an XLA while loop ends the
+fusions around it and sends the predicate to the host. Tracing the same body ``iterations`` times in
+straight-line code, each trip applied only where the stock loop's condition still holds, computes the
+same thing without the loop: bit-identical to ``mjx.step`` on CPU (``tests/envs/test_physics.py``),
+and on one H100 (``simple``, batch 16384, 3 iterations) 1.96M against 1.21M physics steps/s, with
+GPU differences from ``mjx.step`` smaller than those a 1e-6 rad change of the initial joint positions
+makes over the same 20 steps (``benchmarks/solver_loop_probe.py``; ``benchmarks/RESULTS.md``).
+
+How: while ``mjx.step`` is traced, the name ``jax`` inside MJX's solver module is swapped for a view
+of jax whose ``lax.while_loop`` is the unrolled loop (everything else is jax itself), and swapped
+back afterwards. This touches a private MJX module, so it is checked: if a model with constraint rows
+and ``iterations > 1`` is traced and the solver never called ``while_loop`` (a changed MJX), the step
+raises instead of silently falling back; the pinned mujoco-mjx version is the one it was tested with.
+``solver_loop="while"`` is stock ``mjx.step``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+
+import jax
+import jax.numpy as jnp
+from mujoco import mjx
+from mujoco.mjx._src import solver as _mjx_solver
+
+SOLVER_LOOPS = ("unrolled", "while")
+_LOCK = threading.RLock()  # the swap is module-global: one trace at a time goes through it
+
+
+class _View:
+    """``target`` with some attributes replaced (a read-only stand-in for a module)."""
+
+    def __init__(self, target, **overrides):
+        self._target, self._overrides = target, overrides
+
+    def __getattr__(self, name):
+        return self._overrides[name] if name in self._overrides else getattr(self._target, name)
+
+
+def unrolled_while_loop(n: int, calls: list | None = None):
+    """A ``lax.while_loop`` stand-in: ``n`` traced bodies, each kept only where ``cond`` held before it.
+
+    Equal to ``lax.while_loop(cond, body, init)`` whenever the loop would stop within ``n`` trips (MJX's
+    solver loop always does: its condition includes ``iterations``). ``calls`` records each use.
+    """
+
+    def while_loop(cond, body, init):
+        if calls is not None:
+            calls.append(n)
+        x = init
+        for _ in range(n):
+            go = cond(x)
+            y = body(x)
+            x = jax.tree_util.tree_map(lambda new, old, go=go: jnp.where(go, new, old), y, x)
+        return x
+
+    return while_loop
+
+
+@contextlib.contextmanager
+def _unrolled_solver(n: int, calls: list):
+    with _LOCK:
+        saved = _mjx_solver.jax
+        _mjx_solver.jax = _View(jax, lax=_View(jax.lax, while_loop=unrolled_while_loop(n, calls)))
+        try:
+            yield
+        finally:
+            _mjx_solver.jax = saved
+
+
+def step(model: mjx.Model, data: mjx.Data, solver_loop: str = "unrolled") -> mjx.Data:
+    """``mjx.step(model, data)``, with the solver loop as ``solver_loop`` says (module doc)."""
+    if solver_loop == "while":
+        return mjx.step(model, data)
+    if solver_loop != "unrolled":
+        raise ValueError(f"solver_loop must be one of {SOLVER_LOOPS}, got {solver_loop!r}")
+    n = int(model.opt.iterations)
+    calls: list = []
+    with _unrolled_solver(n, calls):
+        out = mjx.step(model, data)
+    has_rows = data._impl.efc_J.size > 0
+    if has_rows and n > 1 and not calls:
+        raise RuntimeError(
+            "solver_loop='unrolled': MJX's solver did not call jax.lax.while_loop while tracing this step, "
+            "so the unrolled loop did not apply (a mujoco-mjx other than the pinned one?); use "
+            "solver_loop='while'"
+        )
+    return out
+
+
+__all__ = ["SOLVER_LOOPS", "step", "unrolled_while_loop"]

@@ -1,0 +1,78 @@
+"""``envs.physics.step``: the solver's iterations unrolled compute what ``mjx.step`` computes."""
+
+import contextlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from tamarl_jax.envs import physics, scene
+
+BATCH, STEPS = 8, 40
+
+
+def _rollout(mx, idx, cmd, solver_loop):
+    """Final data and, per step, the deepest contact of the batch, under ``physics.step``."""
+
+    def run(c):
+        ctrl = jax.vmap(lambda ci: scene.section_commands_to_ctrl(ci, idx))(c)
+        d0 = jax.vmap(lambda u: mjx.make_data(mx).replace(ctrl=u))(ctrl)
+
+        def body(d, _):
+            d = jax.vmap(physics.step, in_axes=(None, 0, None))(mx, d, solver_loop)
+            return d, d._impl.contact.dist.min()
+
+        return jax.lax.scan(body, d0, None, length=STEPS)
+
+    return jax.device_get(jax.jit(run)(jnp.asarray(cmd)))
+
+
+@pytest.fixture(scope="module")
+def simple_model():
+    cfg = scene.make_scene_config("simple")
+    m, idx = scene.build_model(cfg)
+    return cfg, mjx.put_model(m), idx
+
+
+def test_unrolled_solver_equals_mjx_step_while_arms_press_on_the_casing(simple_model):
+    cfg, mx, idx = simple_model
+    assert cfg.solver_loop == "unrolled" and cfg.iterations == 3  # the default this test stands for
+    rng = np.random.default_rng(3)
+    cmd = (rng.uniform(-1, 1, (BATCH,) + idx.command_limit.shape) * idx.command_limit).astype(np.float32)
+    d_while, depth_while = _rollout(mx, idx, cmd, "while")
+    d_unrolled, depth_unrolled = _rollout(mx, idx, cmd, "unrolled")
+    assert (depth_while < 0).sum() >= STEPS // 4  # contacts are active: the solver has work to do
+    # the same computation: on CPU XLA emits the same arithmetic, so the states are bit-identical
+    # (on a GPU fusions differ and rounding with them; benchmarks/solver_loop_probe.py measures that)
+    np.testing.assert_array_equal(d_unrolled.qpos, d_while.qpos)
+    np.testing.assert_array_equal(d_unrolled.qvel, d_while.qvel)
+    np.testing.assert_array_equal(depth_unrolled, depth_while)
+
+
+def test_unrolled_loop_matches_lax_while_loop_on_a_counting_loop():
+    cond = lambda x: (x[0] < x[1]) & (x[2] < 3)  # noqa: E731  (stops early for small targets)
+    body = lambda x: (x[0] + 2.0, x[1], x[2] + 1)  # noqa: E731
+    for target in (0.0, 1.0, 3.0, 10.0):
+        init = (jnp.float32(0.0), jnp.float32(target), jnp.int32(0))
+        want = jax.lax.while_loop(cond, body, init)
+        got = physics.unrolled_while_loop(3)(cond, body, init)
+        assert [float(v) for v in got] == [float(v) for v in want]
+
+
+def test_a_solver_that_no_longer_loops_is_an_error_not_a_silent_fallback(simple_model, monkeypatch):
+    _, mx, _ = simple_model
+    monkeypatch.setattr(physics, "_unrolled_solver", lambda n, calls: contextlib.nullcontext())
+    d = mjx.make_data(mx)
+    with pytest.raises(RuntimeError, match="did not call jax.lax.while_loop"):
+        jax.eval_shape(lambda dd: physics.step(mx, dd), d)
+    jax.eval_shape(lambda dd: physics.step(mx, dd, "while"), d)  # stock mjx.step is unaffected
+
+
+def test_unknown_solver_loop_is_rejected(simple_model):
+    _, mx, _ = simple_model
+    with pytest.raises(ValueError, match="solver_loop must be one of"):
+        physics.step(mx, mjx.make_data(mx), "scan")
+    with pytest.raises(ValueError, match="solver_loop must be 'unrolled' or 'while'"):
+        scene.make_scene_config("simple", solver_loop="fast")

@@ -73,13 +73,14 @@ def parse_with_extension(argv: list[str]) -> tuple[tc.TrainConfig | None, str | 
 
 
 def _env_pairs(args: list[str]) -> list[str]:
-    """Accept ``--env key=value key=value`` (friendlier than tyro's dict syntax ``--env key value``)."""
+    """Accept ``--env key=value key=value`` (friendlier than tyro's dict syntax ``--env key value``), and
+    the same for ``--safety-options``."""
     out, i = [], 0
     while i < len(args):
         a = args[i]
         out.append(a)
         i += 1
-        if a == "--env":
+        if a in ("--env", "--safety-options", "--safety_options"):
             while i < len(args) and not args[i].startswith("--"):
                 k, sep, v = args[i].partition("=")
                 out += [k, v] if sep else [args[i]]

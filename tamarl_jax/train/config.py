@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 
 import jax
 
+from tamarl_jax.envs.safety import SafetyConfig
 from tamarl_jax.envs.scene_config import SCENARIO_NAMES
 from tamarl_jax.train.maddpg import MADDPGConfig
 from tamarl_jax.train.mappo import MAPPOConfig
@@ -60,6 +61,9 @@ class TrainConfig:
     checkpoint_every: int = 1  # chunks between checkpoints (the last chunk is always saved)
     safety: str = "monitor"  # the environment's safety mode (presets: active for TA variants)
     env: dict[str, str] = field(default_factory=dict)  # EnvConfig overrides, e.g. {"max_steps": "200"}
+    # SafetyConfig fields other than the mode, e.g. {"max_concurrent": "4", "min_concurrent": "4"} (no
+    # concurrency cap with 4 arms), so that the safety layer's parts can be ablated one at a time
+    safety_options: dict[str, str] = field(default_factory=dict)
     learner: MAPPOConfig | MASACConfig | MADDPGConfig = field(
         default_factory=MAPPOConfig
     )  # see LEARNER_CONFIGS
@@ -168,7 +172,15 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     if cfg.safety not in SAFETY_MODES:
         raise ValueError(f"safety must be one of {SAFETY_MODES}, got {cfg.safety!r}")
     if "coordinator" in cfg.env or "safety" in cfg.env:
-        raise ValueError("set the coordinator through learner.hierarchy and the safety mode through --safety")
+        raise ValueError(
+            "set the coordinator through learner.hierarchy, the safety mode through --safety and the "
+            "safety layer's other settings through --safety-options"
+        )
+    fields = [f.name for f in dataclasses.fields(SafetyConfig) if f.name != "mode"]
+    unknown = sorted(set(cfg.safety_options) - set(fields))
+    if unknown:
+        raise ValueError(f"unknown safety option(s) {unknown}; valid: {fields} (the mode is --safety)")
+    SafetyConfig(mode=cfg.safety, **{k: parse_literal(v) for k, v in cfg.safety_options.items()})
     want = LEARNER_CONFIGS[cfg.algo]
     if type(cfg.learner) is not want:
         raise ValueError(
@@ -205,7 +217,7 @@ def env_overrides(cfg: TrainConfig) -> dict:
     """EnvConfig overrides of a training config: the preset's safety mode and coordinator, and the
     ``env`` strings parsed as Python literals where they are ones (:func:`parse_literal`)."""
     out = {k: parse_literal(v) for k, v in cfg.env.items()}
-    out["safety"] = cfg.safety
+    out["safety"] = dict(mode=cfg.safety, **{k: parse_literal(v) for k, v in cfg.safety_options.items()})
     out["coordinator"] = "learned" if cfg.learner.hierarchy else "greedy"
     return out
 

@@ -157,7 +157,16 @@ def test_cli_errors_and_presets(tmp_path):
     cfg, resume = parse(["--algo", "mappo", "--seeds", "2", "--env", "max_steps=50", "obs_noise=0.01"])
     assert resume is None and cfg.algo == "mappo" and cfg.seeds == 2
     assert cfg.env == {"max_steps": "50", "obs_noise": "0.01"}
-    assert tc.env_overrides(cfg)["max_steps"] == 50 and tc.env_overrides(cfg)["safety"] == "monitor"
+    assert tc.env_overrides(cfg)["max_steps"] == 50 and tc.env_overrides(cfg)["safety"] == {"mode": "monitor"}
+    # the safety layer's parts, one at a time: no concurrency cap for 4 arms, the suppression kept
+    ta, _ = parse(["--algo", "ta_mappo", "--safety-options", "max_concurrent=4", "min_concurrent=4"])
+    want = {"mode": "active", "max_concurrent": 4, "min_concurrent": 4}
+    assert tc.env_overrides(ta)["safety"] == want and tc.from_dict(tc.to_dict(ta)) == ta
+    unknown = "unknown safety option\\(s\\) \\['max_movers'\\]; valid: \\['min_clearance'"
+    with pytest.raises(SystemExit, match=unknown):
+        parse(["--algo", "ta_mappo", "--safety-options", "max_movers=4"])
+    with pytest.raises(SystemExit, match="need 1 <= min_concurrent <= max_concurrent"):
+        parse(["--algo", "ta_mappo", "--safety-options", "min_concurrent=5"])
     assert not cfg.learner.topology and not cfg.learner.hierarchy
     cfg, _ = parse(["--algo", "ta_mappo", "--learner.topo-coef", "0.25"])
     assert cfg.safety == "active" and cfg.learner.topology and cfg.learner.dual_pool and cfg.learner.hierarchy

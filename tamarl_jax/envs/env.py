@@ -556,6 +556,7 @@ class MultiArmEnv:
             braid_length=word.length,
             nonfinite=nonfinite,
             max_linking=max_linking,
+            waiting=waiting,
         )
         if cfg.debug:
             jax.debug.callback(report_nonfinite, nonfinite, step_no)

@@ -47,7 +47,9 @@ last completion, 0 until then), ``episode_return`` (team), ``braid_length`` (cur
 measures of entanglement beside the thresholded flag: ``max_linking_sum`` (the step's largest pair
 |Lk|, summed over the episode's steps) and ``braid_length_sum`` (the reduced word's length, summed
 likewise). Divided by ``steps`` they give an episode's mean; they tell policies apart where the
-flag's bounds are never reached (``simple``: experiments/README.md).
+flag's bounds are never reached (``simple``: experiments/README.md). ``waiting_arm_steps``: arm-steps
+held back by the safety layer's concurrency cap (would-be holds in ``monitor`` mode): the part of
+``intervention_arm_steps`` that is the cap's, not the action suppression's.
 """
 
 from __future__ import annotations
@@ -73,7 +75,7 @@ STEP_METRICS = ("entangled", "collisions", "interventions", "idle", "nonfinite")
 EPISODE_METRICS = ("steps", "entangled_steps", "collision_arm_steps", "intervention_arm_steps",
                    "idle_arm_steps", "idle_assigned_arm_steps", "pending_arm_steps", "non_generic_steps",
                    "processes_completed", "tasks_completed", "success", "makespan", "episode_return",
-                   "braid_length", "max_linking_sum", "braid_length_sum")  # fmt: skip
+                   "braid_length", "max_linking_sum", "braid_length_sum", "waiting_arm_steps")  # fmt: skip
 METRICS = STEP_METRICS + EPISODE_METRICS  # definitions: docs/environment.md and the env module doc
 
 
@@ -190,10 +192,11 @@ def compute_rewards(
 
 
 def update_metrics(acc, *, entangled, collided, would, idle, busy, pending, non_generic, adv, done, step_no,
-                   team, braid_length, nonfinite, max_linking) -> dict:  # fmt: skip
+                   team, braid_length, nonfinite, max_linking, waiting) -> dict:  # fmt: skip
     """This step's metrics (float32 scalars) from the episode accumulators ``acc`` and the step's flags.
 
-    Per arm [N]: ``collided``, ``would`` (would-be interventions), ``idle``, ``busy``; scalars:
+    Per arm [N]: ``collided``, ``would`` (would-be interventions), ``idle``, ``busy``, ``waiting``
+    (held by the concurrency cap); scalars:
     ``entangled``, ``pending`` (some process pending at the step's start), ``non_generic``, ``done``,
     ``step_no`` (steps into the episode after this one), ``team`` (team reward), ``braid_length``,
     ``nonfinite``, ``max_linking`` (the largest off-diagonal |Lk|); ``adv``: the step's
@@ -217,6 +220,7 @@ def update_metrics(acc, *, entangled, collided, would, idle, busy, pending, non_
         episode_return=f(team),
         max_linking_sum=f(max_linking),
         braid_length_sum=f(braid_length),
+        waiting_arm_steps=f(jnp.sum(waiting)),
     )
     out = {**per_step, **{k: acc[k] + v for k, v in added.items()}}
     out["success"] = f(done)

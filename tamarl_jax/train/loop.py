@@ -49,6 +49,7 @@ EPISODE_KEYS = (
     "episode_return",
     "max_linking_sum",
     "braid_length_sum",
+    "waiting_arm_steps",
 )
 
 
@@ -83,6 +84,8 @@ def study_metrics(sums: dict, num_agents: int) -> dict:
             "succ_pct": 100.0 * s["success"] / ep,
             "idle_pct": 100.0 * s["idle_arm_steps"] / s["pending_arm_steps"],
             "collision_pct": 100.0 * s["collision_arm_steps"] / (num_agents * s["steps"]),
+            # the concurrency cap's part of safint_pct (arm-steps held because the shared zone was full)
+            "wait_pct": 100.0 * s["waiting_arm_steps"] / (num_agents * s["steps"]),
             "return": s["episode_return"] / ep,
             "episode_steps": s["steps"] / ep,
             "tasks_completed": s["tasks_completed"] / ep,

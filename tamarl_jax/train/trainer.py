@@ -38,6 +38,7 @@ SUMMARY_KEYS = (
     "succ_pct",
     "idle_pct",
     "collision_pct",
+    "wait_pct",
     "return",
     "makespan",
     "tasks_completed",

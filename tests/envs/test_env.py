@@ -503,6 +503,11 @@ def test_active_safety_replaces_commands_and_counts(aux):
     if env.cfg.safety.replacement == "hold":
         np.testing.assert_allclose(held, prev[would], atol=1e-6)
     assert (rec["metrics"]["intervention_arm_steps"][:, ok] > 0).any()
+    # waiting_arm_steps accumulates the concurrency cap's holds, a part of the interventions
+    m, wait = rec["metrics"]["waiting_arm_steps"][:, ok], rec["waiting"][:, ok].sum(-1)
+    base = np.where(rec["step"][1:, ok] == 1, 0.0, m[:-1])  # accumulators restart after an auto-reset
+    np.testing.assert_array_equal(m[1:], base + wait[1:])
+    assert (m <= rec["metrics"]["intervention_arm_steps"][:, ok]).all() and wait.sum() > 0
 
 
 def test_truncation_and_hooks(aux):

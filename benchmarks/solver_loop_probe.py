@@ -13,6 +13,7 @@ the host. This probe times, for one scene and batch, ``jit(scan(vmap(mjx.step)))
   while tracing by ``iterations`` unrolled bodies, each applied only where the stock loop's condition
   still holds (the same computation: the ``max |dq|`` column compares each variant with ``while``
   after the same calls);
+- ``unrolled_all``: the line search's ``ls_iterations`` trips unrolled as well;
 - ``perturbed``: stock MJX from initial joint positions moved by 1e-6 rad, the yardstick for how far
   float rounding alone carries two runs apart over the same steps;
 - ``iterations=1``: stock MJX with one iteration (MJX skips the loop then);
@@ -85,6 +86,7 @@ def main(argv=None) -> dict:
         variants = {
             "while": {},
             "unrolled": dict(solver_loop="unrolled"),
+            "unrolled_all": dict(solver_loop="unrolled_all"),
             "iterations=1": dict(iterations=1),
             "perturbed": {},  # stock, initial joint positions moved by 1e-6 rad: the chaos yardstick
             "contacts off": dict(arm_obstacle_contacts=False),

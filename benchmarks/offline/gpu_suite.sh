@@ -55,7 +55,7 @@ physweep) stage physweep "${T_PHYS:-300}" python3 $B/env.py --scenarios ${PHYS_S
        --contacts on --engines ${PHYS_E:-mjx c-rollout} --repeats 3 --steps "${PHYS_STEPS:-100}" --compile-workers "${PHYS_W:-4}" \
        --c-threads "$(nproc)" --sweep ${PHYS_SETS:-default} --json "$OUT/physweep.json" ;;
 solverloop) stage solverloop "${T_SL:-200}" python3 $B/solver_loop_probe.py --scenario ${SL_S:-simple} \
-       --batch ${ENV_B:-16384} --variants ${SL_V:-while unrolled perturbed} --json "$OUT/solver_loop_${SL_S:-simple}.json" ;;
+       --batch ${ENV_B:-16384} --variants ${SL_V:-while unrolled unrolled_all perturbed} --json "$OUT/solver_loop_${SL_S:-simple}.json" ;;
 sweep) for kv in ${SWEEP_SETS:-jacobian=dense eulerdamp=false iterations=1}; do  # one physics option at a time
         stage "sweep_$kv" "${T_SWEEP:-60}" python3 $B/env.py --engines mjx --scenarios ${SWEEP_S:-simple} \
           --batches ${ENV_B:-16384} --contacts on --repeats 3 --set "$kv" --json "$OUT/sweep_${kv//=/_}.json"

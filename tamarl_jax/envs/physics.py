@@ -16,7 +16,10 @@ of jax whose ``lax.while_loop`` is the unrolled loop (everything else is jax its
 back afterwards. This touches a private MJX module, so it is checked: if a model with constraint rows
 and ``iterations > 1`` is traced and the solver never called ``while_loop`` (a changed MJX), the step
 raises instead of silently falling back; the pinned mujoco-mjx version is the one it was tested with.
-``solver_loop="while"`` is stock ``mjx.step``.
+``solver_loop="while"`` is stock ``mjx.step``. ``"unrolled_all"`` also unrolls the line search's
+``ls_iterations`` trips (MJX runs them as a ``scan`` of ``lax.cond``s, another XLA loop per solver
+iteration); equal on CPU to float32 rounding (at most 2.2e-8 rad after 40 steps: the straight-line
+code fuses differently), its GPU speed not yet measured, so it is not the default.
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ import jax.numpy as jnp
 from mujoco import mjx
 from mujoco.mjx._src import solver as _mjx_solver
 
-SOLVER_LOOPS = ("unrolled", "while")
+SOLVER_LOOPS = ("unrolled", "unrolled_all", "while")
 _LOCK = threading.RLock()  # the swap is module-global: one trace at a time goes through it
 
 
@@ -63,35 +66,62 @@ def unrolled_while_loop(n: int, calls: list | None = None):
     return while_loop
 
 
+def unrolled_while_loop_scan(cond_fun, body_fun, init_val, max_iter: int):
+    """MJX's ``_while_loop_scan`` (a ``scan`` of ``max_iter`` trips, each a ``lax.cond`` that runs the
+    body while ``cond_fun`` held after the previous trip) as ``max_iter`` straight-line trips. Under
+    ``vmap`` the ``cond`` is a select of both branches anyway, so this is the same arithmetic."""
+    val, go = init_val, cond_fun(init_val)
+    for _ in range(max_iter):
+        new = body_fun(val)
+        go_new = cond_fun(new)
+        val = jax.tree_util.tree_map(lambda a, b, go=go: jnp.where(go, a, b), new, val)
+        go = go & go_new
+    return val
+
+
 @contextlib.contextmanager
-def _unrolled_solver(n: int, calls: list):
+def _unrolled_solver(n: int, calls: list, line_search: bool = False):
+    """While inside, MJX's solver traces unrolled loops: its iterations, and with ``line_search`` also
+    the trips of every line search. ``calls`` gets ``n`` per solver loop and ``"ls"`` per line search."""
+
+    def line_search_scan(*args):
+        calls.append("ls")
+        return unrolled_while_loop_scan(*args)
+
     with _LOCK:
-        saved = _mjx_solver.jax
+        saved_jax, saved_scan = _mjx_solver.jax, _mjx_solver._while_loop_scan
         _mjx_solver.jax = _View(jax, lax=_View(jax.lax, while_loop=unrolled_while_loop(n, calls)))
+        if line_search:
+            _mjx_solver._while_loop_scan = line_search_scan
         try:
             yield
         finally:
-            _mjx_solver.jax = saved
+            _mjx_solver.jax, _mjx_solver._while_loop_scan = saved_jax, saved_scan
 
 
 def step(model: mjx.Model, data: mjx.Data, solver_loop: str = "unrolled") -> mjx.Data:
     """``mjx.step(model, data)``, with the solver loop as ``solver_loop`` says (module doc)."""
     if solver_loop == "while":
         return mjx.step(model, data)
-    if solver_loop != "unrolled":
+    if solver_loop not in SOLVER_LOOPS:
         raise ValueError(f"solver_loop must be one of {SOLVER_LOOPS}, got {solver_loop!r}")
     n = int(model.opt.iterations)
     calls: list = []
-    with _unrolled_solver(n, calls):
+    with _unrolled_solver(n, calls, line_search=solver_loop == "unrolled_all"):
         out = mjx.step(model, data)
     has_rows = data._impl.efc_J.size > 0
-    if has_rows and n > 1 and not calls:
+    missing = []
+    if has_rows and n > 1 and n not in calls:
+        missing.append("jax.lax.while_loop")
+    if has_rows and solver_loop == "unrolled_all" and "ls" not in calls:
+        missing.append("_while_loop_scan")
+    if missing:
         raise RuntimeError(
-            "solver_loop='unrolled': MJX's solver did not call jax.lax.while_loop while tracing this step, "
-            "so the unrolled loop did not apply (a mujoco-mjx other than the pinned one?); use "
+            f"solver_loop={solver_loop!r}: MJX's solver did not call {' or '.join(missing)} while tracing "
+            "this step, so the unrolled loop did not apply (a mujoco-mjx other than the pinned one?); use "
             "solver_loop='while'"
         )
     return out
 
 
-__all__ = ["SOLVER_LOOPS", "step", "unrolled_while_loop"]
+__all__ = ["SOLVER_LOOPS", "step", "unrolled_while_loop", "unrolled_while_loop_scan"]

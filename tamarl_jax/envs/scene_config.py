@@ -121,7 +121,8 @@ class SceneConfig:
     iterations: int = 3
     ls_iterations: int = 4
     # "unrolled": the solver's iterations traced in straight-line code instead of MJX's while loop, the
-    # same computation, 1.6x the physics steps/s on an H100 (.physics module doc); "while": stock mjx.step
+    # same computation, 1.6x the physics steps/s on an H100 (.physics module doc); "unrolled_all": the line
+    # search's trips too (not measured on a GPU yet); "while": stock mjx.step
     solver_loop: str = "unrolled"
     jacobian: str = "auto"  # dense | sparse | auto (MJX: sparse when nv >= 60)
     eulerdamp: bool = True  # implicit joint damping in Euler (one more factorization of M per step)
@@ -147,8 +148,10 @@ class SceneConfig:
                 raise ValueError(f"target height {h} is off the casing's cylindrical side")
         if self.substeps < 1 or self.timestep <= 0:
             raise ValueError("timestep must be positive and substeps >= 1")
-        if self.solver_loop not in ("unrolled", "while"):
-            raise ValueError(f"solver_loop must be 'unrolled' or 'while', got {self.solver_loop!r}")
+        if self.solver_loop not in ("unrolled", "unrolled_all", "while"):
+            raise ValueError(
+                f"solver_loop must be 'unrolled', 'unrolled_all' or 'while', got {self.solver_loop!r}"
+            )
         if not (isinstance(self.obstacle_shift, int | float) and 0 <= self.obstacle_shift < math.inf):
             raise ValueError(f"obstacle_shift must be a finite number >= 0, got {self.obstacle_shift!r}")
 

@@ -42,13 +42,17 @@ def test_unrolled_solver_equals_mjx_step_while_arms_press_on_the_casing(simple_m
     rng = np.random.default_rng(3)
     cmd = (rng.uniform(-1, 1, (BATCH,) + idx.command_limit.shape) * idx.command_limit).astype(np.float32)
     d_while, depth_while = _rollout(mx, idx, cmd, "while")
-    d_unrolled, depth_unrolled = _rollout(mx, idx, cmd, "unrolled")
     assert (depth_while < 0).sum() >= STEPS // 4  # contacts are active: the solver has work to do
-    # the same computation: on CPU XLA emits the same arithmetic, so the states are bit-identical
-    # (on a GPU fusions differ and rounding with them; benchmarks/solver_loop_probe.py measures that)
-    np.testing.assert_array_equal(d_unrolled.qpos, d_while.qpos)
-    np.testing.assert_array_equal(d_unrolled.qvel, d_while.qvel)
-    np.testing.assert_array_equal(depth_unrolled, depth_while)
+    # the same computation. "unrolled": on CPU XLA emits the same arithmetic, so the states are
+    # bit-identical; "unrolled_all": the straight-line line search fuses differently, so rounding
+    # differs (measured: 8 of 480 joint positions a few float32 ulps, at most 2.2e-8 rad, apart after
+    # the 40 steps). On a GPU both differ by rounding; benchmarks/solver_loop_probe.py measures how far
+    # that carries.
+    for loop, atol in (("unrolled", 0.0), ("unrolled_all", 1e-6)):
+        d_unrolled, depth_unrolled = _rollout(mx, idx, cmd, loop)
+        np.testing.assert_allclose(d_unrolled.qpos, d_while.qpos, rtol=0, atol=atol, err_msg=loop)
+        np.testing.assert_allclose(d_unrolled.qvel, d_while.qvel, rtol=0, atol=100 * atol, err_msg=loop)
+        np.testing.assert_allclose(depth_unrolled, depth_while, rtol=0, atol=atol, err_msg=loop)
 
 
 def test_unrolled_loop_matches_lax_while_loop_on_a_counting_loop():
@@ -61,12 +65,28 @@ def test_unrolled_loop_matches_lax_while_loop_on_a_counting_loop():
         assert [float(v) for v in got] == [float(v) for v in want]
 
 
+def test_unrolled_scan_matches_mjx_while_loop_scan():
+    from mujoco.mjx._src.solver import _while_loop_scan
+
+    cond = lambda x: x[0] < x[1]  # noqa: E731
+    body = lambda x: (x[0] + 1.5, x[1])  # noqa: E731
+    for target in (-1.0, 0.0, 2.0, 4.0, 100.0):
+        init = (jnp.float32(0.0), jnp.float32(target))
+        want = _while_loop_scan(cond, body, init, 4)
+        got = physics.unrolled_while_loop_scan(cond, body, init, 4)
+        assert [float(v) for v in got] == [float(v) for v in want], target
+
+
 def test_a_solver_that_no_longer_loops_is_an_error_not_a_silent_fallback(simple_model, monkeypatch):
     _, mx, _ = simple_model
-    monkeypatch.setattr(physics, "_unrolled_solver", lambda n, calls: contextlib.nullcontext())
+    monkeypatch.setattr(
+        physics, "_unrolled_solver", lambda n, calls, line_search=False: contextlib.nullcontext()
+    )
     d = mjx.make_data(mx)
-    with pytest.raises(RuntimeError, match="did not call jax.lax.while_loop"):
+    with pytest.raises(RuntimeError, match="did not call jax.lax.while_loop while"):
         jax.eval_shape(lambda dd: physics.step(mx, dd), d)
+    with pytest.raises(RuntimeError, match="did not call jax.lax.while_loop or _while_loop_scan"):
+        jax.eval_shape(lambda dd: physics.step(mx, dd, "unrolled_all"), d)
     jax.eval_shape(lambda dd: physics.step(mx, dd, "while"), d)  # stock mjx.step is unaffected
 
 
@@ -74,5 +94,5 @@ def test_unknown_solver_loop_is_rejected(simple_model):
     _, mx, _ = simple_model
     with pytest.raises(ValueError, match="solver_loop must be one of"):
         physics.step(mx, mjx.make_data(mx), "scan")
-    with pytest.raises(ValueError, match="solver_loop must be 'unrolled' or 'while'"):
+    with pytest.raises(ValueError, match="solver_loop must be 'unrolled', 'unrolled_all' or 'while'"):
         scene.make_scene_config("simple", solver_loop="fast")

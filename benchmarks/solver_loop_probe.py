@@ -19,7 +19,7 @@ the host. This probe times, for one scene and batch, ``jit(scan(vmap(mjx.step)))
 - ``iterations=1``: stock MJX with one iteration (MJX skips the loop then);
 - ``contacts off``: no constraint rows at all (the solver is skipped).
 
-Variants other than ``unrolled`` run stock ``mjx.step`` (``solver_loop="while"``). Columns:
+Variants other than ``unrolled*`` run stock ``mjx.step`` (``solver_loop="while"``). Columns:
 physics steps/s (best of ``--calls`` calls of ``--steps`` steps after a warm-up), compile s, the
 largest joint-position difference from ``while`` after the same calls, and the deepest arm-obstacle
 penetration at the end.
@@ -37,29 +37,18 @@ import tamarl_jax  # noqa: F401  (sets the XLA CPU flag; must come before jax)
 import jax
 import jax.numpy as jnp
 import numpy as np
-from mujoco import mjx
+from env import _commands, _compile, lower_mjx
 
-from tamarl_jax.envs import physics, scene
+from tamarl_jax.envs import scene
 
 
 def build(cfg: scene.SceneConfig, batch: int, steps: int, seed: int):
-    """(compiled rollout, initial batched data, compile s) for one variant."""
+    """(compiled rollout, initial batched data, compile s) for one variant: ``benchmarks/env.py``'s MJX
+    rollout and random section commands, with the variant's solver loop."""
     model, index = scene.build_model(cfg)
-    mx = mjx.put_model(model)
-    rng = np.random.default_rng(seed)
-    cmd = rng.uniform(-1, 1, (batch,) + index.command_limit.shape) * index.command_limit
-    ctrl = jnp.asarray(scene.section_commands_to_ctrl(cmd, index), jnp.float32)
-    d0 = jax.jit(jax.vmap(lambda c: mjx.make_data(mx).replace(ctrl=c)))(ctrl)
-
-    def run(d):
-        def body(d, _):
-            return jax.vmap(physics.step, in_axes=(None, 0, None))(mx, d, cfg.solver_loop), None
-
-        return jax.lax.scan(body, d, None, length=steps)[0]
-
-    t0 = time.perf_counter()
-    exe = jax.jit(run).lower(d0).compile()
-    return exe, d0, time.perf_counter() - t0
+    lowered, make, lower_s = lower_mjx(model, batch, steps, cfg.solver_loop)
+    exe, secs = _compile(lowered, lower_s)
+    return exe, make(jnp.asarray(_commands(index, batch, seed), jnp.float32)), secs
 
 
 def main(argv=None) -> dict:

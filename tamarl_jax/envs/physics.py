@@ -32,7 +32,8 @@ import jax.numpy as jnp
 from mujoco import mjx
 from mujoco.mjx._src import solver as _mjx_solver
 
-SOLVER_LOOPS = ("unrolled", "unrolled_all", "while")
+from tamarl_jax.envs.scene_config import SOLVER_LOOPS
+
 _LOCK = threading.RLock()  # the swap is module-global: one trace at a time goes through it
 
 

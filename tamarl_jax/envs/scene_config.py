@@ -28,6 +28,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+SOLVER_LOOPS = ("unrolled", "unrolled_all", "while")  # how .physics.step runs MJX's solver loops
+
 
 @dataclass(frozen=True)
 class ArmType:
@@ -148,10 +150,9 @@ class SceneConfig:
                 raise ValueError(f"target height {h} is off the casing's cylindrical side")
         if self.substeps < 1 or self.timestep <= 0:
             raise ValueError("timestep must be positive and substeps >= 1")
-        if self.solver_loop not in ("unrolled", "unrolled_all", "while"):
-            raise ValueError(
-                f"solver_loop must be 'unrolled', 'unrolled_all' or 'while', got {self.solver_loop!r}"
-            )
+        if self.solver_loop not in SOLVER_LOOPS:
+            names = ", ".join(f"'{n}'" for n in SOLVER_LOOPS[:-1]) + f" or '{SOLVER_LOOPS[-1]}'"
+            raise ValueError(f"solver_loop must be {names}, got {self.solver_loop!r}")
         if not (isinstance(self.obstacle_shift, int | float) and 0 <= self.obstacle_shift < math.inf):
             raise ValueError(f"obstacle_shift must be a finite number >= 0, got {self.obstacle_shift!r}")
 

@@ -75,13 +75,22 @@ def _commit() -> str:
         return "unknown"
 
 
+def _cell(m: dict, dec: int) -> str:
+    """mean +- std, with the seeds that define it where not all do (makespan needs a success)."""
+    if m["mean"] is None:
+        return "-"
+    n = len(m["per_seed"])
+    of = "" if m.get("seeds", n) == n else f" ({m['seeds']} of {n} seeds)"
+    return f"{m['mean']:.{dec}f} +- {m['std']:.{dec}f}{of}"
+
+
 def markdown(results: list[dict]) -> str:
     head = "| scenario | row | " + " | ".join(c for _, c in COLUMNS) + " | env steps / seed | seeds |"
     lines = [head, "|" + " --- |" * (len(COLUMNS) + 4)]
     dec = {k: DECIMALS.get(k, 1) for k, _ in COLUMNS}
     for r in results:
         m = r["summary"]["metrics"]
-        cells = [f"{m[k]['mean']:.{dec[k]}f} +- {m[k]['std']:.{dec[k]}f}" for k, _ in COLUMNS]
+        cells = [_cell(m[k], dec[k]) for k, _ in COLUMNS]
         lines.append(f"| {r['scenario']} | {r['row']} | " + " | ".join(cells)
                      + f" | {r['summary']['env_steps_per_seed']} | {r['summary']['seeds']} |")  # fmt: skip
     return "\n".join(lines)

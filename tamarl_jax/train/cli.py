@@ -89,14 +89,11 @@ def _env_pairs(args: list[str]) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    from tamarl_jax.train.trainer import train_run
+    from tamarl_jax.train.trainer import format_metric, train_run
 
     cfg, resume, extend_to = parse_with_extension(sys.argv[1:] if argv is None else argv)
     summary = train_run(cfg, resume=resume, extend_to=extend_to)
     print(json.dumps({k: v for k, v in summary.items() if k != "metrics"}, indent=1))
     for k, v in summary["metrics"].items():
-        print(
-            f"{k:>16}: {v['mean']:8.2f} +- {v['std']:.2f}  "
-            f"(per seed {', '.join(f'{x:.2f}' for x in v['per_seed'])})"
-        )
+        print(format_metric(k, v))
     return summary

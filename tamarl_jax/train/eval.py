@@ -34,7 +34,7 @@ from tamarl_jax.train.checkpoint import Checkpointer
 from tamarl_jax.train.evaluate import episode_table_sums
 from tamarl_jax.train.loop import study_metrics
 from tamarl_jax.train.run_dir import write_json_atomic
-from tamarl_jax.train.trainer import Compiled, compiled, summarize
+from tamarl_jax.train.trainer import Compiled, compiled, format_metric, summarize
 
 
 def _episode_qpos(c: Compiled, learner_state, key, deterministic: bool) -> np.ndarray:
@@ -118,7 +118,7 @@ def main(argv=None) -> dict:
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
     for k, v in out["metrics"].items():
-        print(f"{k:>16}: {v['mean']:8.2f} +- {v['std']:.2f}")
+        print(format_metric(k, v))
     if "video" in out:
         print("video:", out["video"])
     return out

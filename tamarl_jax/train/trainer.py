@@ -162,12 +162,30 @@ def chunk_record(cfg: tc.TrainConfig, metrics: dict, num_agents: int, wall: floa
 
 
 def summarize(per_seed: dict) -> dict:
-    """{column: {"mean", "std", "per_seed"}} over seeds (std with ddof=0; NaN-free columns only)."""
+    """{column: {"mean", "std", "per_seed", "seeds"}} over seeds (std with ddof=0).
+
+    A column can be undefined for a seed (``makespan`` where none of its episodes succeeded): that
+    seed's entry is ``None`` (JSON null, not NaN, which JSON does not have) and it is left out of the
+    mean and std; ``seeds`` counts the seeds that define the column, and mean and std are ``None``
+    where none does. Averaging it in would turn the whole column into NaN.
+    """
     out = {}
     for k in SUMMARY_KEYS:
-        v = np.asarray(per_seed[k], np.float64)
-        out[k] = dict(mean=float(np.mean(v)), std=float(np.std(v)), per_seed=[float(x) for x in v])
+        v = np.asarray(per_seed[k], np.float64).reshape(-1)
+        ok = np.isfinite(v)
+        mean, std = (float(np.mean(v[ok])), float(np.std(v[ok]))) if ok.any() else (None, None)
+        seeds = [float(x) if f else None for x, f in zip(v, ok, strict=True)]
+        out[k] = dict(mean=mean, std=std, per_seed=seeds, seeds=int(ok.sum()))
     return out
+
+
+def format_metric(name: str, m: dict) -> str:
+    """One line of a summary for the terminal: mean +- std, the seeds that define it, per seed."""
+    num = lambda x: "-" if x is None else f"{x:.2f}"  # noqa: E731
+    n = len(m["per_seed"])
+    of = "" if m["seeds"] == n else f" over {m['seeds']} of {n} seeds"
+    seeds = ", ".join(map(num, m["per_seed"]))
+    return f"{name:>16}: {num(m['mean']):>8} +- {num(m['std'])}{of}  (per seed {seeds})"
 
 
 def _progress(total: int, initial: int, enabled: bool):

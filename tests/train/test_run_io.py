@@ -410,3 +410,35 @@ def test_zero_size_leaves_round_trip(tmp_path):
         back, _ = ckpt.restore(None, jax.eval_shape(lambda: state))
     assert back["empty"].shape == (0, 3) and back["ids"].dtype == jnp.int32
     np.testing.assert_array_equal(back["x"], state["x"])
+
+
+# --------------------------------------------------------------------------------------------------
+# Summary over seeds
+
+
+def test_summary_leaves_out_only_the_seeds_where_a_column_is_undefined(tmp_path):
+    """``makespan`` is defined only where an episode succeeded: one seed without a success must not
+    turn the column into NaN (as it did before), nor be averaged in as a number; every other column
+    keeps all seeds."""
+    from tamarl_jax.train.trainer import SUMMARY_KEYS, format_metric, summarize
+
+    per_seed = {k: np.array([1.0, 2.0, 4.0]) for k in SUMMARY_KEYS}
+    per_seed["makespan"] = np.array([397.5, 136.5, np.nan])
+    per_seed["succ_pct"] = np.array([60.0, 100.0, 0.0])
+    out = summarize(per_seed)
+    assert out["makespan"] == dict(mean=267.0, std=130.5, per_seed=[397.5, 136.5, None], seeds=2)
+    assert out["succ_pct"]["mean"] == pytest.approx(160 / 3) and out["succ_pct"]["seeds"] == 3
+    assert out["return"]["std"] == pytest.approx(np.std([1.0, 2.0, 4.0]))
+    none = summarize({**per_seed, "makespan": np.full(3, np.nan)})["makespan"]
+    assert none == dict(mean=None, std=None, per_seed=[None] * 3, seeds=0)
+    # It round-trips through strict JSON and prints what it is.
+    write_json_atomic(tmp_path / "s.json", out)
+    assert _strict_json(tmp_path / "s.json")["makespan"]["seeds"] == 2
+    assert format_metric("makespan", out["makespan"]) == (
+        "        makespan:   267.00 +- 130.50 over 2 of 3 seeds  (per seed 397.50, 136.50, -)"
+    )
+    assert (
+        format_metric("makespan", none)
+        == "        makespan:        - +- - over 0 of 3 seeds  (per seed -, -, -)"
+    )
+    assert "over" not in format_metric("return", out["return"])

@@ -50,12 +50,15 @@ on the 2-core CPU (batch 32, physics steps/s; numbers moved by ~10% with machine
   Newton forms and factors an nv x nv Hessian (nv = 150 in complex). CG-3 matched converged Newton's
   penetrations (max 11 mm under rate-limited pushing into the casing; Newton-1: 17 mm, CG-1: 73 mm).
 - The solver's iterations run unrolled rather than in MJX's while loop (``solver_loop``, :mod:`.physics`):
-  the same computation (bit-identical on CPU), 1.96M against 1.21M physics steps/s on one H100.
+  the same computation (bit-identical on CPU); on one H100 1.97M against 1.22M physics steps/s on
+  simple, 0.68M against 0.45M on complex.
 - Euler, 10 ms step (the smallest step for MuJoCo's default 20 ms contact time constant), 5 substeps
-  per 50 ms control step; joint damping integrated implicitly (``eulerdamp``; +15% when off, but then
-  the heavily damped short links are near the explicit stability limit); armature keeps the short
-  distal links stable under the 10 ms step. ``jacobian`` auto (sparse for nv >= 60): dense was 25%
-  slower on CPU for complex (GPU may differ; the benchmark should measure it).
+  per 50 ms control step; joint damping integrated implicitly (``eulerdamp``). Explicit damping would
+  be stable (``h * damping / armature <= 1.5 < 2``) and 7-8% faster on the H100, but its arm tips
+  stray 1.6x (simple) to 2.8x (complex) farther from a converged reference
+  (``benchmarks/eulerdamp_probe.py``); armature keeps the short distal links stable under the 10 ms
+  step. ``jacobian`` auto (sparse for nv >= 60): dense was 25% slower on CPU for complex and, with the
+  unrolled loop, 11% slower on the H100 for simple.
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 # The GPU measurements of benchmarks/RESULTS.md in one batched command, each stage under its own time
 # limit, writing what it measured to $OUT (default ./gpu_out) as soon as it is done:
 #
-#     STAGES="info topo ncu kernels env envstep parts physweep solverloop sweep trainbench runs" bash benchmarks/offline/gpu_suite.sh
+#     STAGES="info topo ncu kernels env envstep parts physweep phases solverloop sweep trainbench runs" bash benchmarks/offline/gpu_suite.sh
 #
 # Needs the site tarball of pack_site.sh at $SITE_TAR (default .whl/site.tar.xz) unless the packages
 # are installed. Stage settings are environment variables (defaults in the case arms below), e.g.
@@ -54,6 +54,8 @@ kernels) stage kernels "${T_KER:-200}" bash -c "ncu --clock-control none --metri
 physweep) stage physweep "${T_PHYS:-300}" python3 $B/env.py --scenarios ${PHYS_S:-simple} --batches ${ENV_B:-16384} \
        --contacts on --engines ${PHYS_E:-mjx c-rollout} --repeats 3 --steps "${PHYS_STEPS:-100}" --compile-workers "${PHYS_W:-4}" \
        --c-threads "$(nproc)" --sweep ${PHYS_SETS:-default} --json "$OUT/physweep.json" ;;
+phases) stage phases "${T_PHASES:-240}" bash -c "cd $B && python3 physics_phases.py --scenario ${PHASES_S:-simple} \
+       --batch ${ENV_B:-16384} ${PHASES_ARGS:-} --json $OUT/phases_${PHASES_S:-simple}.json" ;;
 solverloop) stage solverloop "${T_SL:-200}" python3 $B/solver_loop_probe.py --scenario ${SL_S:-simple} \
        --batch ${ENV_B:-16384} --variants ${SL_V:-while unrolled unrolled_all perturbed} --json "$OUT/solver_loop_${SL_S:-simple}.json" ;;
 sweep) for kv in ${SWEEP_SETS:-jacobian=dense eulerdamp=false iterations=1}; do  # one physics option at a time

@@ -161,19 +161,30 @@ def chunk_record(cfg: tc.TrainConfig, metrics: dict, num_agents: int, wall: floa
     return row
 
 
+# Columns that a seed may leave undefined without anything being wrong: makespan is measured over
+# successful episodes only.
+CONDITIONAL_KEYS = ("makespan",)
+
+
 def summarize(per_seed: dict) -> dict:
     """{column: {"mean", "std", "per_seed", "seeds"}} over seeds (std with ddof=0).
 
-    A column can be undefined for a seed (``makespan`` where none of its episodes succeeded): that
-    seed's entry is ``None`` (JSON null, not NaN, which JSON does not have) and it is left out of the
-    mean and std; ``seeds`` counts the seeds that define the column, and mean and std are ``None``
-    where none does. Averaging it in would turn the whole column into NaN.
+    A conditional column (:data:`CONDITIONAL_KEYS`: ``makespan`` where none of a seed's episodes
+    succeeded) can be undefined for a seed: that seed's entry is ``None`` (JSON null; JSON has no NaN)
+    and it is left out of the mean and std; ``seeds`` counts the seeds that define the column, and
+    mean and std are ``None`` where none does. Any other column that is not finite is a fault (a
+    diverged seed), so it stays NaN in the mean and std, loudly, instead of being averaged away.
     """
     out = {}
     for k in SUMMARY_KEYS:
         v = np.asarray(per_seed[k], np.float64).reshape(-1)
         ok = np.isfinite(v)
-        mean, std = (float(np.mean(v[ok])), float(np.std(v[ok]))) if ok.any() else (None, None)
+        if k not in CONDITIONAL_KEYS:
+            mean, std = float(np.mean(v)), float(np.std(v))
+        elif ok.any():
+            mean, std = float(np.mean(v[ok])), float(np.std(v[ok]))
+        else:
+            mean = std = None
         seeds = [float(x) if f else None for x, f in zip(v, ok, strict=True)]
         out[k] = dict(mean=mean, std=std, per_seed=seeds, seeds=int(ok.sum()))
     return out
@@ -181,9 +192,11 @@ def summarize(per_seed: dict) -> dict:
 
 def format_metric(name: str, m: dict) -> str:
     """One line of a summary for the terminal: mean +- std, the seeds that define it, per seed."""
-    num = lambda x: "-" if x is None else f"{x:.2f}"  # noqa: E731
+    num = lambda x: "-" if x is None else f"{x:.2f}"  # noqa: E731  (NaN prints as nan)
     n = len(m["per_seed"])
     of = "" if m["seeds"] == n else f" over {m['seeds']} of {n} seeds"
+    if m["mean"] is not None and not np.isfinite(m["mean"]):
+        of = f" (not finite in {n - m['seeds']} of {n} seeds)"
     seeds = ", ".join(map(num, m["per_seed"]))
     return f"{name:>16}: {num(m['mean']):>8} +- {num(m['std'])}{of}  (per seed {seeds})"
 

@@ -419,7 +419,7 @@ def test_zero_size_leaves_round_trip(tmp_path):
 def test_summary_leaves_out_only_the_seeds_where_a_column_is_undefined(tmp_path):
     """``makespan`` is defined only where an episode succeeded: one seed without a success must not
     turn the column into NaN (as it did before), nor be averaged in as a number; every other column
-    keeps all seeds."""
+    keeps all seeds, and a NaN in one of them stays NaN."""
     from tamarl_jax.train.trainer import SUMMARY_KEYS, format_metric, summarize
 
     per_seed = {k: np.array([1.0, 2.0, 4.0]) for k in SUMMARY_KEYS}
@@ -442,3 +442,13 @@ def test_summary_leaves_out_only_the_seeds_where_a_column_is_undefined(tmp_path)
         == "        makespan:        - +- - over 0 of 3 seeds  (per seed -, -, -)"
     )
     assert "over" not in format_metric("return", out["return"])
+    # A column that must be defined for every seed stays NaN when one seed diverged: a fault is not
+    # averaged away (JSON gets null for it).
+    bad = summarize({**per_seed, "return": np.array([1.0, np.nan, 4.0])})["return"]
+    assert np.isnan(bad["mean"]) and np.isnan(bad["std"]) and bad["per_seed"] == [1.0, None, 4.0]
+    assert bad["seeds"] == 2
+    assert format_metric("return", bad) == (
+        "          return:      nan +- nan (not finite in 1 of 3 seeds)  (per seed 1.00, -, 4.00)"
+    )
+    write_json_atomic(tmp_path / "bad.json", {"return": bad})
+    assert _strict_json(tmp_path / "bad.json")["return"]["mean"] is None

@@ -85,11 +85,12 @@ def rollout(m: mujoco.MjModel, idx, plan: np.ndarray, substeps: int) -> tuple[np
     tip_site = np.asarray(idx.tip_site_ids)
     tips = np.zeros(plan.shape[:3] + (3,))
     pen, finite = 0.0, True
+    ctrl = np.asarray(scene.section_commands_to_ctrl(plan, idx), np.float64)  # [E, T, nu]
     for e in range(plan.shape[0]):
         mujoco.mj_resetData(m, d)
         mujoco.mj_forward(m, d)
         for t in range(plan.shape[1]):
-            d.ctrl[:] = np.asarray(scene.section_commands_to_ctrl(plan[e, t], idx), np.float64)
+            d.ctrl[:] = ctrl[e, t]
             for _ in range(substeps):
                 mujoco.mj_step(m, d)
                 if d.ncon:

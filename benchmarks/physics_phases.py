@@ -64,8 +64,13 @@ def _solver(solver_loop: str):
             return d.replace(qacc=d.qacc_smooth)
         if solver_loop == "while":
             return sensor.sensor_acc(m, mjx_solver.solve(m, d))
-        with physics._unrolled_solver(int(m.opt.iterations), [], line_search=solver_loop == "unrolled_all"):
-            return sensor.sensor_acc(m, mjx_solver.solve(m, d))
+        calls: list = []
+        n, line_search = int(m.opt.iterations), solver_loop == "unrolled_all"
+        with physics._unrolled_solver(n, calls, line_search=line_search):
+            d = sensor.sensor_acc(m, mjx_solver.solve(m, d))
+        if n > 1 and not calls:  # as physics.step: never time the stock loop by mistake
+            raise RuntimeError(f"solver_loop={solver_loop!r} did not apply to MJX's solver")
+        return d
 
     return solve
 
@@ -159,7 +164,7 @@ def main(argv=None) -> dict:
         print(f"{r['phase']:>50} {r['compile_s']:9.1f} {r['prefix_us']:14.4f} {r['phase_us']:13.4f} "
               f"{100 * r['share']:5.1f}%")  # fmt: skip
     # The last prefix is the whole step: the same state as physics.step from the same data.
-    one = jax.jit(lambda d: prefix_rollout(mx, 1, [f for _, f in steps_fns])(d))(d0)
+    one = prefix_rollout(mx, 1, [f for _, f in steps_fns])(d0)
     ref = jax.jit(jax.vmap(lambda y: physics.step(mx, y, cfg.solver_loop)))(d0)
     diff = float(jnp.max(jnp.abs(one.qpos - ref.qpos)))
     print(f"# whole-step prefix against physics.step after one step: max |dq| = {diff:.2e}; physics "

@@ -19,7 +19,8 @@ raises instead of silently falling back; the pinned mujoco-mjx version is the on
 ``solver_loop="while"`` is stock ``mjx.step``. ``"unrolled_all"`` also unrolls the line search's
 ``ls_iterations`` trips (MJX runs them as a ``scan`` of ``lax.cond``s, another XLA loop per solver
 iteration); equal on CPU to float32 rounding (at most 2.2e-8 rad after 40 steps: the straight-line
-code fuses differently), its GPU speed not yet measured, so it is not the default.
+code fuses differently); on one H100 it was 2% faster than ``"unrolled"`` on simple and no faster on
+complex, so it is not the default.
 """
 
 from __future__ import annotations

@@ -124,7 +124,7 @@ class SceneConfig:
     ls_iterations: int = 4
     # "unrolled": the solver's iterations traced in straight-line code instead of MJX's while loop, the
     # same computation, 1.6x the physics steps/s on an H100 (.physics module doc); "unrolled_all": the line
-    # search's trips too (not measured on a GPU yet); "while": stock mjx.step
+    # search's trips too (+2% on simple, +0% on complex on an H100); "while": stock mjx.step
     solver_loop: str = "unrolled"
     jacobian: str = "auto"  # dense | sparse | auto (MJX: sparse when nv >= 60)
     eulerdamp: bool = True  # implicit joint damping in Euler (one more factorization of M per step)

@@ -65,18 +65,30 @@ sweep) for kv in ${SWEEP_SETS:-jacobian=dense eulerdamp=false iterations=1}; do 
 trainbench) stage trainbench "${T_TB:-200}" python3 $B/train.py --algos ${TB_A:-ta_mappo mappo} --scenarios simple \
        --batches ${TB_B:-1024} --rollout 64 --updates 2 --repeats 2 --json "$OUT/train.json" ;;
 runs) # ALGOS entries are ALGO or LABEL=ALGO; a label's own arguments come from ARGS_<LABEL>, e.g.
-      # ALGOS="masac masac_nocdq=masac" ARGS_masac_nocdq="--learner.no-clipped-double-q"
+      # ALGOS="masac masac_nocdq=masac" ARGS_masac_nocdq="--learner.no-clipped-double-q".
+      # PARALLEL=1 trains them at once (small batches leave the GPU idle between kernel launches; the
+      # log's lines carry the label; steps/s of runs that shared the GPU are not solo throughputs).
+      # RESUME=1 continues a label's unfinished run under RUN_ROOT (kept while the machine stays warm).
+      # Everything a run wrote but its checkpoints comes back as $OUT/runs_${RUNS_TAG:-runs}.tar.gz.
+      root=${RUN_ROOT:-/tmp/runs}; labs=()
       for spec in ${ALGOS:-ta_mappo mappo}; do
-        a=${spec#*=}; lab=${spec%%=*}; extra="ARGS_$lab"
-        stage "run_$lab" "${T_RUN:-270}" python3 -m tamarl_jax.train --algo "$a" --scenario "${SCEN:-simple}" \
-          --seeds 3 --updates "${UPD:-60}" --updates-per-chunk "${UPC:-10}" --eval-episodes 64 \
-          --run-root "/tmp/runs/$lab" --no-progress ${RUN_ARGS:-} ${!extra:-}
-        d=$(ls -d /tmp/runs/"$lab"/"$a"-* 2>/dev/null | tail -1)
-        if [ -n "$d" ]; then
-          cp "$d/metrics.jsonl" "$OUT/${lab}_metrics.jsonl" 2>/dev/null
-          cp "$d/summary.json" "$OUT/${lab}_summary.json" 2>/dev/null
+        a=${spec#*=}; lab=${spec%%=*}; extra="ARGS_$lab"; labs+=("$lab")
+        d=$(ls -d "$root/$lab/$a"-* 2>/dev/null | tail -1)
+        if [ "${RESUME:-0}" = 1 ] && [ -n "$d" ] && [ ! -f "$d/summary.json" ]; then
+          cmd=(python3 -m tamarl_jax.train --resume "$d")  # its saved config, --no-progress too
+        else
+          cmd=(python3 -m tamarl_jax.train --algo "$a" --scenario "${SCEN:-simple}" --seeds 3
+               --updates "${UPD:-60}" --updates-per-chunk "${UPC:-10}" --eval-episodes 64
+               --run-root "$root/$lab" --no-progress ${RUN_ARGS:-} ${!extra:-})
         fi
-      done ;;
+        if [ "${PARALLEL:-0}" = 1 ]; then
+          stage "run_$lab" "${T_RUN:-270}" "${cmd[@]}" > >(sed -u "s/^/[$lab] /") &
+        else
+          stage "run_$lab" "${T_RUN:-270}" "${cmd[@]}"
+        fi
+      done
+      wait
+      (cd "$root" && tar czf "$OUT/runs_${RUNS_TAG:-runs}.tar.gz" --ignore-failed-read --exclude=checkpoints "${labs[@]}") ;;
 *) echo "unknown stage $s" | tee -a "$LOG" ;;
 esac; done
 echo "done at $(el)s" | tee -a "$LOG"

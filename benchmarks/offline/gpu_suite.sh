@@ -66,8 +66,10 @@ trainbench) stage trainbench "${T_TB:-200}" python3 $B/train.py --algos ${TB_A:-
        --batches ${TB_B:-1024} --rollout 64 --updates 2 --repeats 2 --json "$OUT/train.json" ;;
 runs) # ALGOS entries are ALGO or LABEL=ALGO; a label's own arguments come from ARGS_<LABEL>, e.g.
       # ALGOS="masac masac_nocdq=masac" ARGS_masac_nocdq="--learner.no-clipped-double-q".
-      # PARALLEL=1 trains them at once (small batches leave the GPU idle between kernel launches; the
-      # log's lines carry the label; steps/s of runs that shared the GPU are not solo throughputs).
+      # PARALLEL=1 trains them at once (the log's lines carry the label; steps/s of runs that shared
+      # the GPU are not solo throughputs). Measured on one H100 (session 21): three MAPPO-family runs
+      # at the GPU preset together trained 78k steps/s against 71-76k for one alone (the GPU already
+      # 99% busy); two off-policy runs 95k against 72-75k.
       # RESUME=1 continues a label's unfinished run under RUN_ROOT (kept while the machine stays warm).
       # Everything a run wrote but its checkpoints comes back as $OUT/runs_${RUNS_TAG:-runs}.tar.gz.
       root=${RUN_ROOT:-/tmp/runs}; labs=()

@@ -266,6 +266,10 @@ def validate(cfg: EnvConfig) -> None:
             raise ValueError(f"arm_priority has {len(cfg.arm_priority)} entries but the scene {n} arms")
         if sorted(cfg.arm_priority) != list(range(n)):
             raise ValueError(f"arm_priority must be a permutation of range({n}), got {cfg.arm_priority}")
+    if cfg.safety.min_concurrent > n:
+        raise ValueError(
+            f"safety.min_concurrent={cfg.safety.min_concurrent} is more than the scene's {n} arms"
+        )
     if cfg.learned_conflicts not in LEARNED_CONFLICTS:
         raise ValueError(
             f"learned_conflicts must be one of {LEARNED_CONFLICTS}, got {cfg.learned_conflicts!r}"

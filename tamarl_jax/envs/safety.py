@@ -34,7 +34,12 @@ off by default (a second round is still not a fixed point; the next step's check
 **Dynamic concurrency.** Arms whose predicted tip lies within ``zone_radius`` of the casing axis and
 whose commands change (and that were not suppressed: a held or retracting arm is already dealt with)
 are *moving in the zone*. Only the C highest-priority of them go (ties: lower index); the rest wait
-(hold), with ``C = round(max_concurrent - risk (max_concurrent - min_concurrent))``. ``risk`` in
+(hold), with ``C = round(max_concurrent - risk (max_concurrent - min_concurrent))``, where
+``max_concurrent=None`` (the default) means every arm: at zero risk nothing waits, and C falls with
+risk alone. (A fixed ceiling of 3, the default before session 21, held back 1 of 4 arms on
+``simple_arc`` and 7 of 10 on ``complex`` when nothing was at risk; on ``simple_arc`` TA-MAPPO
+completed 2.33 tasks with it against 4.00 (100% success) from all 4 arms, 3 seeds on one H100,
+benchmarks/RESULTS.md.) ``risk`` in
 [0, 1] is the largest of |Lk| / max_abs_linking over pairs, |writhe| / max_abs_writhe over arms,
 min_clearance / surface clearance over pairs, and reduced braid length / max_braid_length, of the
 *current* configuration, clipped: one quantity at its threshold gives the minimum C. Self-clearance
@@ -78,7 +83,7 @@ class SafetyConfig:
     replacement: str = "hold"  # "hold" (keep previous commands) | "retract" (prev * (1 - retract_fraction))
     retract_fraction: float = 0.5
     zone_radius: float = 0.45  # m: a tip within this distance of the casing axis is in the shared zone
-    max_concurrent: int = 3  # C at zero risk
+    max_concurrent: int | None = None  # C at zero risk; None: every arm (module doc)
     min_concurrent: int = 1  # C at full risk
     braid_axis_angle: float = 0.0  # projection axis for braid letters (strands = arm tips' x, y)
     repredict: bool = False  # one more prediction round on the replaced commands (module doc)
@@ -92,7 +97,8 @@ class SafetyConfig:
             raise ValueError(f"safety replacement must be one of {REPLACEMENTS}, got {self.replacement!r}")
         if not 0.0 <= self.retract_fraction <= 1.0:
             raise ValueError(f"retract_fraction must be in [0, 1], got {self.retract_fraction}")
-        if not 1 <= self.min_concurrent <= self.max_concurrent:
+        top = self.min_concurrent if self.max_concurrent is None else self.max_concurrent
+        if isinstance(self.max_concurrent, bool) or not 1 <= self.min_concurrent <= top:
             # C = 0 could deadlock: risk only falls when arms move.
             got = f"{self.min_concurrent}, {self.max_concurrent}"
             raise ValueError(f"need 1 <= min_concurrent <= max_concurrent, got {got}")
@@ -156,10 +162,11 @@ def topological_risk(
     return jnp.clip(jnp.max(terms), 0.0, 1.0)
 
 
-def concurrency_cap(cfg: SafetyConfig, risk: jax.Array) -> jax.Array:
-    """C = round(max - risk (max - min)), rounding halves up, as int32."""
-    c = cfg.max_concurrent - risk * (cfg.max_concurrent - cfg.min_concurrent)
-    return jnp.clip(jnp.floor(c + 0.5), cfg.min_concurrent, cfg.max_concurrent).astype(jnp.int32)
+def concurrency_cap(cfg: SafetyConfig, risk: jax.Array, num_arms: int) -> jax.Array:
+    """C = round(max - risk (max - min)), rounding halves up, as int32; max None: ``num_arms``."""
+    hi = num_arms if cfg.max_concurrent is None else cfg.max_concurrent
+    c = hi - risk * (hi - cfg.min_concurrent)
+    return jnp.clip(jnp.floor(c + 0.5), cfg.min_concurrent, hi).astype(jnp.int32)
 
 
 def _ranks_below(priority: jax.Array) -> jax.Array:
@@ -271,7 +278,7 @@ def safety_filter(
         safe = jnp.where(suppressed[:, None], replacement, commands)
 
     risk = topological_risk(cfg, current, word, link_radius)
-    cap = concurrency_cap(cfg, risk)
+    cap = concurrency_cap(cfg, risk, pred.tips.shape[0])
     in_zone = jnp.hypot(pred.tips[:, 0], pred.tips[:, 1]) < cfg.zone_radius
     contending = moved & in_zone & ~suppressed
     ahead = jnp.sum(contending[None, :] & below, axis=1)  # contenders ranked above each arm

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 
 import jax
 
+from tamarl_jax.envs.config import make_env_config
 from tamarl_jax.envs.safety import SafetyConfig
 from tamarl_jax.envs.scene_config import SCENARIO_NAMES
 from tamarl_jax.train.maddpg import MADDPGConfig
@@ -181,6 +182,9 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     if unknown:
         raise ValueError(f"unknown safety option(s) {unknown}; valid: {fields} (the mode is --safety)")
     SafetyConfig(mode=cfg.safety, **{k: parse_literal(v) for k, v in cfg.safety_options.items()})
+    # The environment's own checks (cheap: no model is built), e.g. a min_concurrent above the
+    # scenario's arm count, fail here, before anything compiles.
+    make_env_config(cfg.scenario, **env_overrides(cfg))
     want = LEARNER_CONFIGS[cfg.algo]
     if type(cfg.learner) is not want:
         raise ValueError(

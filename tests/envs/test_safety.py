@@ -16,6 +16,7 @@ import pytest
 from mujoco import mjx
 
 from tamarl_jax.envs import scene
+from tamarl_jax.envs.config import make_env_config
 from tamarl_jax.envs.safety import REASONS, SafetyConfig, predict, safety_filter, surface_clearance
 from tamarl_jax.topology import TopologyFeatures, append_letters, empty_word, topology_features
 
@@ -173,24 +174,30 @@ def _with_linking(feats, lk):
     return TopologyFeatures(linking=link, writhe=feats.writhe, clearance=feats.clearance)
 
 
-def test_concurrency_cap_falls_with_risk_and_keeps_the_highest_priorities(world):
+@pytest.mark.parametrize(
+    "max_concurrent, want",
+    # risk ~0.02, 0.5, 1. Default None: C from all 4 arms; a fixed 3: C = 3, 2, 1 (halves round up).
+    [(None, [4, 3, 1]), (3, [3, 2, 1])],
+)
+def test_concurrency_cap_falls_with_risk_and_keeps_the_highest_priorities(world, max_concurrent, want):
     w = world
+    cfg = dataclasses.replace(ACTIVE, max_concurrent=max_concurrent)
     zero = jnp.asarray(w.zero)
     cmd = _cmd(w, a0=[0.05], a1=[0.05], a2=[0.05], a3=[0.05])  # four small moves, all tips in the zone
     priority = [0.1, 0.9, 0.5, 0.3]
     order = np.argsort(priority)[::-1]  # 1, 2, 3, 0
     _, feats = w.settle(w.mx, zero)
     caps = []
-    for lk in (0.0, 0.25, 0.5):  # risk 0 (nearly), 0.5, 1 -> C = 3, 2, 1
-        out, _ = _run(w, ACTIVE, zero, zero, cmd, priority, current=_with_linking(feats, lk))
+    for lk in (0.0, 0.25, 0.5):
+        out, _ = _run(w, cfg, zero, zero, cmd, priority, current=_with_linking(feats, lk))
         assert out.moving_in_zone.all() and not out.suppressed.any()
         moving = np.any(out.commands != np.asarray(zero), axis=1)
         assert moving.sum() == out.cap
         np.testing.assert_array_equal(moving, np.isin(np.arange(4), order[: out.cap]))
         np.testing.assert_array_equal(out.waiting, ~moving)
         caps.append(int(out.cap))
-        assert out.risk == pytest.approx(max(lk / ACTIVE.max_abs_linking, 0.01 / 0.478), abs=1e-3)
-    assert caps == [3, 2, 1]
+        assert out.risk == pytest.approx(max(lk / cfg.max_abs_linking, 0.01 / 0.478), abs=1e-3)
+    assert caps == want
 
 
 def _sigma1_word(n):
@@ -221,6 +228,11 @@ def test_invalid_settings_raise():
         SafetyConfig(replacement="freeze")
     with pytest.raises(ValueError, match="min_concurrent"):
         SafetyConfig(min_concurrent=0)
+    with pytest.raises(ValueError, match="min_concurrent"):
+        SafetyConfig(min_concurrent=3, max_concurrent=2)
+    SafetyConfig(min_concurrent=3)  # max None (every arm): checked against the scene's arm count
+    with pytest.raises(ValueError, match="min_concurrent=5 is more than the scene's 4 arms"):
+        make_env_config("simple", safety=dict(mode="active", min_concurrent=5))
 
 
 def test_shapes_dtypes_and_vmap(world, collision):
@@ -232,7 +244,8 @@ def test_shapes_dtypes_and_vmap(world, collision):
         (zero, zero, _cmd(w, a0=[0.05], a1=[0.05], a2=[0.05], a3=[0.05]), [0.1, 0.9, 0.5, 0.3]),
         (cmd, cmd, _cmd(w, a0=HIT["a0"], a1=[1.8, 1.6]), PRIORITY),
     ]
-    singles = [_run(w, ACTIVE, *case)[0] for case in cases]
+    cap3 = dataclasses.replace(ACTIVE, max_concurrent=3)  # so that one of case 2's four movers waits
+    singles = [_run(w, cap3, *case)[0] for case in cases]
     out = singles[0]
     chex.assert_shape([out.commands], (n, c))
     chex.assert_shape([out.would_intervene, out.suppressed, out.waiting, out.moving_in_zone], (n,))
@@ -249,7 +262,7 @@ def test_shapes_dtypes_and_vmap(world, collision):
     prev, cmds = stack([p for _, p, _, _ in cases]), stack([x for _, _, x, _ in cases])
     prio = jnp.asarray([p for *_, p in cases], jnp.float32)
     words = stack([empty_word(16)] * len(cases))
-    batched = jax.device_get(w.filt(ACTIVE, True)(data, cmds, prev, prio, w.radius, words, feats))
+    batched = jax.device_get(w.filt(cap3, True)(data, cmds, prev, prio, w.radius, words, feats))
     for k, single in enumerate(singles):
         row = jax.tree.map(lambda b, k=k: b[k], batched)
         jax.tree.map(lambda b, s: np.testing.assert_allclose(b, s, atol=1e-5), row, single)

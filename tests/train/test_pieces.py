@@ -166,7 +166,9 @@ def test_cli_errors_and_presets(tmp_path):
     with pytest.raises(SystemExit, match=unknown):
         parse(["--algo", "ta_mappo", "--safety-options", "max_movers=4"])
     with pytest.raises(SystemExit, match="need 1 <= min_concurrent <= max_concurrent"):
-        parse(["--algo", "ta_mappo", "--safety-options", "min_concurrent=5"])
+        parse(["--algo", "ta_mappo", "--safety-options", "min_concurrent=3", "max_concurrent=2"])
+    with pytest.raises(SystemExit, match="min_concurrent=5 is more than the scene's 4 arms"):
+        parse(["--algo", "ta_mappo", "--safety-options", "min_concurrent=5"])  # the cap's top is every arm
     assert not cfg.learner.topology and not cfg.learner.hierarchy
     cfg, _ = parse(["--algo", "ta_mappo", "--learner.topo-coef", "0.25"])
     assert cfg.safety == "active" and cfg.learner.topology and cfg.learner.dual_pool and cfg.learner.hierarchy

@@ -4,7 +4,13 @@ Each run is ``label=path``, where path is a run folder or its ``metrics.jsonl`` 
 one record per chunk, every value a list with one entry per seed). At each requested step the script
 takes, per run, the last training record at or before that step, so that runs with different chunk
 sizes (on-policy 65k transitions per chunk, off-policy 82k) are read at the same budget and never
-ahead of it. A run that has not reached a step shows ``-``.
+ahead of it. A run that has not reached a step shows ``-``. A chunk in which no episode finished (many
+off-policy chunks: 160 steps, shorter than a 400-step episode) has no training values and is skipped,
+so the record read is the last with finished episodes.
+
+``--run-mean`` prints instead, per run and key, the mean over all of its chunks with finished episodes
+(up to ``--up-to`` steps), first per seed, then mean +- std over seeds, with the per-seed means: the
+run-wide rates that a single step's record is too noisy for.
 
     python experiments/compare_curves.py masac=runs/masac-simple-... ta_masac=runs/ta_masac-simple-... \
         --keys train/ent_pct train/max_lk_mean train/tasks_completed --steps 500000 1000000 1500000
@@ -17,6 +23,8 @@ import json
 import math
 import sys
 from pathlib import Path
+
+COUNTS = ("train/episodes", "train/nonfinite")  # defined (0) even in a chunk where no episode finished
 
 
 def load(path: str | Path) -> list[dict]:
@@ -31,9 +39,50 @@ def load(path: str | Path) -> list[dict]:
         if not line:
             continue
         r = json.loads(line)
-        if "step" in r and any(k.startswith("train/") for k in r):
+        ended = any(k.startswith("train/") and k not in COUNTS and _defined(v) for k, v in r.items())
+        if "step" in r and ended:
             rows.append(r)
     return sorted(rows, key=lambda r: r["step"])
+
+
+def _defined(values) -> bool:
+    """Whether a per-seed list (or a number) holds at least one finite value."""
+    vals = values if isinstance(values, list) else [values]
+    return any(v is not None and math.isfinite(float(v)) for v in vals)
+
+
+def run_means(rows: list[dict], key: str, up_to: int | None = None) -> tuple[float, float, list] | None:
+    """(mean, std over seeds, per-seed means) of ``key`` over the records up to ``up_to`` steps."""
+    per_seed: list[list[float]] = []
+    for r in rows:
+        if (up_to is not None and r["step"] > up_to) or key not in r:
+            continue
+        vals = r[key] if isinstance(r[key], list) else [r[key]]
+        per_seed += [[] for _ in range(len(vals) - len(per_seed))]
+        for i, v in enumerate(vals):
+            if v is not None and math.isfinite(float(v)):
+                per_seed[i].append(float(v))
+    means = [sum(v) / len(v) if v else None for v in per_seed]
+    ms = mean_std(means)
+    return None if ms is None else (ms[0], ms[1], means)
+
+
+def run_mean_table(runs: dict[str, list[dict]], keys: list[str], up_to: int | None, digits: int = 3) -> str:
+    """A markdown table: one row per run, one column per key (mean +- std over seeds; per seed)."""
+    lines = ["| run | records | last step | " + " | ".join(keys) + " |", "|" + " --- |" * (len(keys) + 3)]
+    for label, rows in runs.items():
+        used = [r for r in rows if up_to is None or r["step"] <= up_to]
+        cells = []
+        for k in keys:
+            m = run_means(rows, k, up_to)
+            if m is None:
+                cells.append("-")
+                continue
+            seeds = ", ".join("-" if v is None else f"{v:.{digits}f}" for v in m[2])
+            cells.append(f"{m[0]:.{digits}f} +- {m[1]:.{digits}f} ({seeds})")
+        last = used[-1]["step"] if used else "-"
+        lines.append(f"| {label} | {len(used)} | {last} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def at_step(rows: list[dict], step: int) -> dict | None:
@@ -77,6 +126,8 @@ def main(argv=None) -> str:
                                                    "train/tasks_completed", "train/return"])  # fmt: skip
     ap.add_argument("--steps", nargs="+", type=int, help="default: every step the shortest run logged")
     ap.add_argument("--digits", type=int, default=3)
+    ap.add_argument("--run-mean", action="store_true", help="per run: the mean over all its records")
+    ap.add_argument("--up-to", type=int, default=None, help="with --run-mean: only records up to this step")
     args = ap.parse_args(argv)
     runs = {}
     for spec in args.runs:
@@ -86,6 +137,12 @@ def main(argv=None) -> str:
         runs[label] = load(path)
         if not runs[label]:
             raise SystemExit(f"{label}: no training records in {path}")
+    if args.run_mean:
+        if args.steps:
+            raise SystemExit("--run-mean averages over every record: drop --steps (use --up-to)")
+        out = run_mean_table(runs, args.keys, args.up_to, args.digits)
+        print(out)
+        return out
     steps = args.steps or [r["step"] for r in min(runs.values(), key=lambda rows: rows[-1]["step"])]
     out = table(runs, args.keys, steps, args.digits)
     print(out)

@@ -223,8 +223,12 @@ def test_curve_comparison_reads_each_run_at_or_before_the_step(tmp_path):
 
     a, b = tmp_path / "a", tmp_path / "b.jsonl"
     a.mkdir()
-    rows_a = [{"step": 100, "train/ent_pct": [1.0, 3.0]}, {"step": 200, "train/ent_pct": [2.0, None]},
-              {"step": 200, "eval/ent_pct": [9.0, 9.0]}]  # fmt: skip
+    rows_a = [
+        {"step": 100, "train/ent_pct": [1.0, 3.0]},
+        {"step": 200, "train/ent_pct": [2.0, None]},
+        {"step": 200, "eval/ent_pct": [9.0, 9.0]},
+        {"step": 300, "train/ent_pct": [None, None], "train/episodes": [0.0, 0.0]},
+    ]  # no episode ended
     (a / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows_a) + "\n")
     b.write_text(json.dumps({"step": 150, "train/ent_pct": [5.0, 5.0, 8.0]}) + "\n")
     out = main([f"A={a}", f"B={b}", "--keys", "train/ent_pct", "--steps", "120", "250", "90", "--digits=2"])
@@ -234,5 +238,18 @@ def test_curve_comparison_reads_each_run_at_or_before_the_step(tmp_path):
     assert lines[2] == "| 250 (at 200) | A | 2.00 +- 0.00 |"  # the NaN seed is skipped
     assert lines[3] == "| 250 (at 150) | B | 6.00 +- 1.41 |"
     assert lines[4] == "| 90 (at -) | A | - |"
+    # The chunk at 300 finished no episode: 350 reads the record at 200.
+    assert main([f"A={a}", "--keys", "train/ent_pct", "--steps", "350", "--digits=2"]).splitlines()[2] == (
+        "| 350 (at 200) | A | 2.00 +- 0.00 |"
+    )
+    # Run-wide means: per seed over its finite records (1.5 and 3.0), then over seeds.
+    mean = main([f"A={a}", f"B={b}", "--keys", "train/ent_pct", "--run-mean", "--digits=2"]).splitlines()[2:]
+    assert mean == ["| A | 2 | 200 | 2.25 +- 0.75 (1.50, 3.00) |",
+                    "| B | 1 | 150 | 6.00 +- 1.41 (5.00, 5.00, 8.00) |"]  # fmt: skip
+    assert main([f"A={a}", "--keys", "train/ent_pct", "--run-mean", "--up-to", "150"]).splitlines()[2] == (
+        "| A | 1 | 100 | 2.000 +- 1.000 (1.000, 3.000) |"
+    )
+    with pytest.raises(SystemExit, match="drop --steps"):
+        main([f"A={a}", "--run-mean", "--steps", "100"])
     with pytest.raises(SystemExit, match="label=path"):
         main([str(a)])

@@ -2,7 +2,7 @@
 # The GPU measurements of benchmarks/RESULTS.md in one batched command, each stage under its own time
 # limit, writing what it measured to $OUT (default ./gpu_out) as soon as it is done:
 #
-#     STAGES="info topo ncu kernels env envstep parts physweep phases solverloop sweep trainbench runs" bash benchmarks/offline/gpu_suite.sh
+#     STAGES="info topo ncu kernels env envstep parts physweep phases solverloop sweep trainbench determinism runs" bash benchmarks/offline/gpu_suite.sh
 #
 # Needs the site tarball of pack_site.sh at $SITE_TAR (default .whl/site.tar.xz) unless the packages
 # are installed. Stage settings are environment variables (defaults in the case arms below), e.g.
@@ -64,6 +64,9 @@ sweep) for kv in ${SWEEP_SETS:-jacobian=dense eulerdamp=false iterations=1}; do 
       done ;;
 trainbench) stage trainbench "${T_TB:-200}" python3 $B/train.py --algos ${TB_A:-ta_mappo mappo} --scenarios simple \
        --batches ${TB_B:-1024} --rollout 64 --updates 2 --repeats 2 --json "$OUT/train.json" ;;
+determinism) stage determinism "${T_DET:-400}" python3 $B/determinism.py --algo ${DET_A:-ta_mappo} \
+       --scenario ${DET_S:-simple_arc} --updates ${DET_UPD:-20} --updates-per-chunk 10 --repeats 2 \
+       --flags "" "--xla_gpu_deterministic_ops=true" --json "$OUT/determinism.json" ;;
 runs) # ALGOS entries are ALGO or LABEL=ALGO; a label's own arguments come from ARGS_<LABEL>, e.g.
       # ALGOS="masac masac_nocdq=masac" ARGS_masac_nocdq="--learner.no-clipped-double-q".
       # PARALLEL=1 trains them at once (the log's lines carry the label; steps/s of runs that shared

@@ -253,3 +253,24 @@ def test_curve_comparison_reads_each_run_at_or_before_the_step(tmp_path):
         main([f"A={a}", "--run-mean", "--steps", "100"])
     with pytest.raises(SystemExit, match="label=path"):
         main([str(a)])
+
+
+def test_determinism_comparison_finds_the_first_difference():
+    """benchmarks/determinism.py: bit-equal records (NaN = NaN, timings ignored) compare equal; the
+    first differing value is named by step and key, with the largest relative difference."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+    from determinism import compare
+
+    base = [{"step": 10, "train/return": [-1.0, None], "time/chunk_s": 3.0},
+            {"step": 20, "train/return": [-0.5, 2.0], "learn/kl": 0.01}]  # fmt: skip
+    same = [{"step": 10, "train/return": [-1.0, None], "time/chunk_s": 9.0},
+            {"step": 20, "train/return": [-0.5, 2.0], "learn/kl": 0.01}]  # fmt: skip
+    assert compare(base, same) == dict(equal=True, first_diff="-", max_rel_diff=0.0)
+    off = [same[0], {"step": 20, "train/return": [-0.5, 2.5], "learn/kl": 0.011}]
+    c = compare(base, off)
+    assert not c["equal"] and c["first_diff"] == "20 learn/kl[0]"  # keys in sorted order
+    assert c["max_rel_diff"] == pytest.approx(0.5 / 2.5)
+    assert compare(base, base[:1])["equal"] is False  # a missing record is a difference

@@ -36,10 +36,10 @@ whose commands change (and that were not suppressed: a held or retracting arm is
 are *moving in the zone*. Only the C highest-priority of them go (ties: lower index); the rest wait
 (hold), with ``C = round(max_concurrent - risk (max_concurrent - min_concurrent))``, where
 ``max_concurrent=None`` (the default) means every arm: at zero risk nothing waits, and C falls with
-risk alone. (A fixed ceiling of 3, the default before session 21, held back 1 of 4 arms on
-``simple_arc`` and 7 of 10 on ``complex`` when nothing was at risk; on ``simple_arc`` TA-MAPPO
-completed 2.33 tasks with it against 4.00 (100% success) from all 4 arms, 3 seeds on one H100,
-benchmarks/RESULTS.md.) ``risk`` in
+risk alone. (A fixed ceiling of 3, the default before session 21, let at most 3 of 4 arms on
+``simple_arc`` and 3 of 10 on ``complex`` move in the zone when nothing was at risk; on
+``simple_arc`` TA-MAPPO completed 2.33 tasks with it against 4.00 (100% success) from all 4 arms,
+3 seeds on one H100, benchmarks/RESULTS.md.) ``risk`` in
 [0, 1] is the largest of |Lk| / max_abs_linking over pairs, |writhe| / max_abs_writhe over arms,
 min_clearance / surface clearance over pairs, and reduced braid length / max_braid_length, of the
 *current* configuration, clipped: one quantity at its threshold gives the minimum C. Self-clearance

@@ -45,10 +45,19 @@ def load(path: str | Path) -> list[dict]:
     return sorted(rows, key=lambda r: r["step"])
 
 
+def _seeds(values) -> list:
+    """A record's value as a per-seed list (a plain number counts as one seed)."""
+    return values if isinstance(values, list) else [values]
+
+
+def _finite(v) -> bool:
+    """A seed's value is usable: not None (NaN as written) and finite."""
+    return v is not None and math.isfinite(float(v))
+
+
 def _defined(values) -> bool:
     """Whether a per-seed list (or a number) holds at least one finite value."""
-    vals = values if isinstance(values, list) else [values]
-    return any(v is not None and math.isfinite(float(v)) for v in vals)
+    return any(map(_finite, _seeds(values)))
 
 
 def run_means(rows: list[dict], key: str, up_to: int | None = None) -> tuple[float, float, list] | None:
@@ -57,10 +66,10 @@ def run_means(rows: list[dict], key: str, up_to: int | None = None) -> tuple[flo
     for r in rows:
         if (up_to is not None and r["step"] > up_to) or key not in r:
             continue
-        vals = r[key] if isinstance(r[key], list) else [r[key]]
+        vals = _seeds(r[key])
         per_seed += [[] for _ in range(len(vals) - len(per_seed))]
         for i, v in enumerate(vals):
-            if v is not None and math.isfinite(float(v)):
+            if _finite(v):
                 per_seed[i].append(float(v))
     means = [sum(v) / len(v) if v else None for v in per_seed]
     ms = mean_std(means)
@@ -96,8 +105,7 @@ def at_step(rows: list[dict], step: int) -> dict | None:
 
 def mean_std(values) -> tuple[float, float] | None:
     """Mean and (population) std of a per-seed list, skipping None (NaN as written); None if empty."""
-    vals = [float(v) for v in (values if isinstance(values, list) else [values]) if v is not None]
-    vals = [v for v in vals if math.isfinite(v)]
+    vals = [float(v) for v in _seeds(values) if _finite(v)]
     if not vals:
         return None
     m = sum(vals) / len(vals)

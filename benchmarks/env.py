@@ -70,7 +70,8 @@ def _commands(index: scene.SceneIndex, batch: int, seed: int) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- MJX
-def lower_mjx(model: mujoco.MjModel, batch: int, steps: int, solver_loop: str = "unrolled"):
+def lower_mjx(model: mujoco.MjModel, batch: int, steps: int, solver_loop: str = "unrolled",
+              mass_ops: str = "mjx"):  # fmt: skip
     """(lowered jit(scan(vmap(physics.step))) for [B] environments, its batched data maker, lower s)."""
     mx = mjx.put_model(model)
 
@@ -79,7 +80,7 @@ def lower_mjx(model: mujoco.MjModel, batch: int, steps: int, solver_loop: str = 
 
     def run(d):
         def body(d, _):
-            return jax.vmap(physics.step, in_axes=(None, 0, None))(mx, d, solver_loop), None
+            return jax.vmap(physics.step, in_axes=(None, 0, None, None))(mx, d, solver_loop, mass_ops), None
 
         return jax.lax.scan(body, d, None, length=steps)[0]
 
@@ -296,14 +297,15 @@ def main(argv=None) -> dict:
         flush=True,
     )
 
-    cases = []  # (scenario, options label, contacts, batch, model, index, solver loop)
+    cases = []  # (scenario, options label, contacts, batch, model, index, (solver loop, mass ops))
     for name in args.scenarios:
         for label, opts in sweep.items():
             for c in args.contacts:
                 opts_all = {**args.overrides, **opts}
                 cfg = scene.make_scene_config(name, arm_obstacle_contacts=c == "on", **opts_all)
                 model, index = scene.build_model(cfg)
-                cases += [(name, label, c, b, model, index, cfg.solver_loop) for b in args.batches]
+                loop = (cfg.solver_loop, cfg.mass_ops)
+                cases += [(name, label, c, b, model, index, loop) for b in args.batches]
 
     compiled = {}  # (scenario, options, contacts, batch) -> (executable, data maker, compile s)
     if "mjx" in args.engines and args.compile_workers > 1:  # all compiles first, several at a time
@@ -313,7 +315,7 @@ def main(argv=None) -> dict:
             futures = {}
             for name, label, c, b, model, _, loop in cases:
                 # tracing holds the GIL: serial
-                lowered, make, lower_s = lower_mjx(model, b, args.steps, loop)
+                lowered, make, lower_s = lower_mjx(model, b, args.steps, *loop)
                 futures[name, label, c, b] = (pool.submit(_compile, lowered, lower_s), make)
             for key, (fut, make) in futures.items():
                 exe, secs = fut.result()
@@ -339,7 +341,7 @@ def main(argv=None) -> dict:
         if "mjx" in args.engines:
             key = (name, label, c, b)
             if key not in compiled:  # one at a time: compile right before timing
-                lowered, make, lower_s = lower_mjx(model, b, args.steps, loop)
+                lowered, make, lower_s = lower_mjx(model, b, args.steps, *loop)
                 exe, secs = _compile(lowered, lower_s)
                 compiled[key] = (exe, make, secs)
             exe, make, comp = compiled[key]

@@ -52,7 +52,7 @@ kernels) stage kernels "${T_KER:-200}" bash -c "ncu --clock-control none --metri
        --arms 10 --segments 12 --batches 16384 ${NCU_ARGS:---kernel} --reps 2 > $OUT/ncu_kernels.csv; \
        grep -c . $OUT/ncu_kernels.csv" ;;  # every kernel of every pass, with its GPU time
 physweep) stage physweep "${T_PHYS:-300}" python3 $B/env.py --scenarios ${PHYS_S:-simple} --batches ${ENV_B:-16384} \
-       --contacts on --engines ${PHYS_E:-mjx c-rollout} --repeats 3 --steps "${PHYS_STEPS:-100}" --compile-workers "${PHYS_W:-4}" \
+       --contacts ${PHYS_C:-on} --engines ${PHYS_E:-mjx c-rollout} --repeats 3 --steps "${PHYS_STEPS:-100}" --compile-workers "${PHYS_W:-4}" \
        --c-threads "$(nproc)" --sweep ${PHYS_SETS:-default} --json "$OUT/physweep.json" ;;
 phases) stage phases "${T_PHASES:-240}" bash -c "cd $B && python3 physics_phases.py --scenario ${PHASES_S:-simple} \
        --batch ${ENV_B:-16384} ${PHASES_ARGS:-} --json $OUT/phases_${PHASES_S:-simple}.json" ;;

@@ -446,8 +446,9 @@ class MultiArmEnv:
 
         # ---- physics
         data = state.data.replace(ctrl=section_commands_to_ctrl(cmd, idx))
-        loop = cfg.scene.solver_loop
-        data = lax.fori_loop(0, cfg.scene.substeps, lambda _, d: physics.step(self.mjx_model, d, loop), data)
+        loop, ops = cfg.scene.solver_loop, cfg.scene.mass_ops
+        data = lax.fori_loop(0, cfg.scene.substeps, lambda _, d: physics.step(self.mjx_model, d, loop, ops),
+                             data)  # fmt: skip
         if cfg.refresh_kinematics:
             data = mjx.kinematics(self.mjx_model, data)
 

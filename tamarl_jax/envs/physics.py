@@ -20,7 +20,8 @@ raises instead of silently falling back; the pinned mujoco-mjx version is the on
 ``ls_iterations`` trips (MJX runs them as a ``scan`` of ``lax.cond``s, another XLA loop per solver
 iteration); equal on CPU to float32 rounding (at most 2.2e-8 rad after 40 steps: the straight-line
 code fuses differently); on one H100 it was 2% faster than ``"unrolled"`` on simple and no faster on
-complex, so it is not the default.
+complex, so it is not the default. ``"exact"`` replaces the iterative solver altogether by the exact
+contact-space solution of the same problem (:mod:`.contact_solver`; frictionless contacts only).
 """
 
 from __future__ import annotations
@@ -31,9 +32,12 @@ import threading
 import jax
 import jax.numpy as jnp
 from mujoco import mjx
+from mujoco.mjx._src import forward as _mjx_forward
+from mujoco.mjx._src import smooth, support
 from mujoco.mjx._src import solver as _mjx_solver
 
-from tamarl_jax.envs.scene_config import SOLVER_LOOPS
+from tamarl_jax.envs import contact_solver, mass_matrix
+from tamarl_jax.envs.scene_config import MASS_OPS, SOLVER_LOOPS
 
 _LOCK = threading.RLock()  # the swap is module-global: one trace at a time goes through it
 
@@ -101,14 +105,80 @@ def _unrolled_solver(n: int, calls: list, line_search: bool = False):
             _mjx_solver.jax, _mjx_solver._while_loop_scan = saved_jax, saved_scan
 
 
-def step(model: mjx.Model, data: mjx.Data, solver_loop: str = "unrolled") -> mjx.Data:
-    """``mjx.step(model, data)``, with the solver loop as ``solver_loop`` says (module doc)."""
-    if solver_loop == "while":
-        return mjx.step(model, data)
+@contextlib.contextmanager
+def _exact_solver(calls: list):
+    """While inside, MJX's forward pass calls :func:`.contact_solver.solve` in place of its solver."""
+
+    def solve(m, d):
+        calls.append("exact")
+        return contact_solver.solve(m, d)
+
+    with _LOCK:
+        saved = _mjx_forward.solver
+        _mjx_forward.solver = _View(_mjx_solver, solve=solve)
+        try:
+            yield
+        finally:
+            _mjx_forward.solver = saved
+
+
+@contextlib.contextmanager
+def _mass_ops(kind: str, calls: list):
+    """While inside (``kind="unrolled"``), MJX's sparse M routines are those of :mod:`.mass_matrix`;
+    ``calls`` gets each one's name when it is traced."""
+    if kind == "mjx":
+        yield
+        return
+
+    def counted(fn):
+        def wrapped(*args):
+            calls.append(fn.__name__)
+            return fn(*args)
+
+        return wrapped
+
+    with _LOCK:
+        saved = smooth.factor_m, smooth.solve_m, support.mul_m
+        smooth.factor_m, smooth.solve_m = counted(mass_matrix.factor_m), counted(mass_matrix.solve_m)
+        support.mul_m = counted(mass_matrix.mul_m)
+        try:
+            yield
+        finally:
+            smooth.factor_m, smooth.solve_m, support.mul_m = saved
+
+
+def step(model: mjx.Model, data: mjx.Data, solver_loop: str = "unrolled", mass_ops: str = "mjx") -> mjx.Data:
+    """``mjx.step(model, data)``, with the solver loop as ``solver_loop`` says and MJX's sparse
+    mass-matrix routines as ``mass_ops`` says (module doc)."""
     if solver_loop not in SOLVER_LOOPS:
         raise ValueError(f"solver_loop must be one of {SOLVER_LOOPS}, got {solver_loop!r}")
-    n = int(model.opt.iterations)
+    if mass_ops not in MASS_OPS:
+        raise ValueError(f"mass_ops must be one of {MASS_OPS}, got {mass_ops!r}")
     calls: list = []
+    with _mass_ops(mass_ops, calls):
+        out = _step(model, data, solver_loop)
+    if mass_ops == "unrolled" and support.is_sparse(model) and "factor_m" not in calls:
+        raise RuntimeError(
+            "mass_ops='unrolled': MJX's step did not call smooth.factor_m while tracing (a mujoco-mjx other "
+            "than the pinned one?); use mass_ops='mjx'"
+        )
+    return out
+
+
+def _step(model: mjx.Model, data: mjx.Data, solver_loop: str) -> mjx.Data:
+    if solver_loop == "while":
+        return mjx.step(model, data)
+    calls: list = []
+    if solver_loop == "exact":
+        with _exact_solver(calls):
+            out = mjx.step(model, data)
+        if data._impl.efc_J.size > 0 and not calls:
+            raise RuntimeError(
+                "solver_loop='exact': MJX's forward pass did not call solver.solve while tracing this step "
+                "(a mujoco-mjx other than the pinned one?); use solver_loop='while'"
+            )
+        return out
+    n = int(model.opt.iterations)
     with _unrolled_solver(n, calls, line_search=solver_loop == "unrolled_all"):
         out = mjx.step(model, data)
     has_rows = data._impl.efc_J.size > 0
@@ -126,4 +196,4 @@ def step(model: mjx.Model, data: mjx.Data, solver_loop: str = "unrolled") -> mjx
     return out
 
 
-__all__ = ["SOLVER_LOOPS", "step", "unrolled_while_loop", "unrolled_while_loop_scan"]
+__all__ = ["MASS_OPS", "SOLVER_LOOPS", "step", "unrolled_while_loop", "unrolled_while_loop_scan"]

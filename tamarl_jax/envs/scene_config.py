@@ -28,7 +28,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-SOLVER_LOOPS = ("unrolled", "unrolled_all", "while")  # how .physics.step runs MJX's solver loops
+SOLVER_LOOPS = ("unrolled", "unrolled_all", "while", "exact")  # how .physics.step runs the constraint solver
+MASS_OPS = ("mjx", "unrolled")  # MJX's sparse M routines as scatters, or straight-line (.mass_matrix)
 
 
 @dataclass(frozen=True)
@@ -126,6 +127,7 @@ class SceneConfig:
     # same computation, 1.6x the physics steps/s on an H100 (.physics module doc); "unrolled_all": the line
     # search's trips too (+2% on simple, +0% on complex on an H100); "while": stock mjx.step
     solver_loop: str = "unrolled"
+    mass_ops: str = "mjx"  # "unrolled": MJX's sparse factor/solve/multiply by M in straight-line code
     jacobian: str = "auto"  # dense | sparse | auto (MJX: sparse when nv >= 60)
     eulerdamp: bool = True  # implicit joint damping in Euler (one more factorization of M per step)
     gravity: float = 0.0  # m/s^2; arms are taken as gravity-compensated (see module doc)
@@ -153,6 +155,8 @@ class SceneConfig:
         if self.solver_loop not in SOLVER_LOOPS:
             names = ", ".join(f"'{n}'" for n in SOLVER_LOOPS[:-1]) + f" or '{SOLVER_LOOPS[-1]}'"
             raise ValueError(f"solver_loop must be {names}, got {self.solver_loop!r}")
+        if self.mass_ops not in MASS_OPS:
+            raise ValueError(f"mass_ops must be one of {MASS_OPS}, got {self.mass_ops!r}")
         if not (isinstance(self.obstacle_shift, int | float) and 0 <= self.obstacle_shift < math.inf):
             raise ValueError(f"obstacle_shift must be a finite number >= 0, got {self.obstacle_shift!r}")
 

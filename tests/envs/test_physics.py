@@ -94,5 +94,9 @@ def test_unknown_solver_loop_is_rejected(simple_model):
     _, mx, _ = simple_model
     with pytest.raises(ValueError, match="solver_loop must be one of"):
         physics.step(mx, mjx.make_data(mx), "scan")
-    with pytest.raises(ValueError, match="solver_loop must be 'unrolled', 'unrolled_all' or 'while'"):
+    with pytest.raises(ValueError, match="must be 'unrolled', 'unrolled_all', 'while' or 'exact'"):
         scene.make_scene_config("simple", solver_loop="fast")
+    with pytest.raises(ValueError, match="mass_ops must be one of"):
+        physics.step(mx, mjx.make_data(mx), "unrolled", "scatter")
+    with pytest.raises(ValueError, match="mass_ops must be one of"):
+        scene.make_scene_config("simple", mass_ops="dense")

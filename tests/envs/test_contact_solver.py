@@ -1,0 +1,151 @@
+"""The exact contact solver (``solver_loop="exact"``) and the straight-line M routines (``mass_ops``).
+
+References are independent of the code under test: float64 numpy (a brute-force search over active
+sets for the LCP, ``numpy.linalg`` for M), and MJX's own CG solver run to convergence.
+"""
+
+import contextlib
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from mujoco import mjx
+from mujoco.mjx._src import forward as mjx_forward
+from mujoco.mjx._src import smooth, support
+from mujoco.mjx._src import solver as mjx_solver
+
+from tamarl_jax.envs import contact_solver, mass_matrix, physics, scene
+
+BATCH, WARM = 4, 30
+
+
+def brute_force_lcp(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The f >= 0 with w = a f + b >= 0 and f'w = 0, by trying every active set (float64)."""
+    a, b = a.astype(np.float64), b.astype(np.float64)
+    n, tol = len(b), 1e-9 * (1 + np.abs(b).max())
+    for r in range(n + 1):
+        for s in itertools.combinations(range(n), r):
+            s, f = list(s), np.zeros(n)
+            if s:
+                f[s] = np.linalg.solve(a[np.ix_(s, s)], -b[s])
+            if (f >= -tol).all() and (a @ f + b >= -tol).all():
+                return f
+    raise AssertionError("no complementary solution")
+
+
+def _spd(rng, n):
+    q = rng.normal(size=(n, n))
+    return q @ q.T + 0.05 * n * np.eye(n)
+
+
+def test_lcp_matches_brute_force_on_random_spd_problems():
+    rng = np.random.default_rng(0)
+    n, cases = 6, 200
+    a = np.stack([_spd(rng, n) for _ in range(cases)])
+    b = rng.normal(size=(cases, n))
+    b[: cases // 4] = np.abs(b[: cases // 4])  # nothing pushes: the answer is f = 0
+    f, settled = jax.jit(jax.vmap(lambda x, y: contact_solver.lcp(x, y, 6)))(
+        jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32)
+    )
+    f, settled = np.asarray(f), np.asarray(settled)
+    assert (f[: cases // 4] == 0).all()
+    ok = 0
+    for k in range(cases):
+        want = brute_force_lcp(a[k], b[k])
+        if settled[k]:
+            ok += 1
+            np.testing.assert_allclose(f[k], want, rtol=1e-3, atol=1e-4 * (1 + np.abs(want).max()))
+    # coupled random problems are harder than contacts (mostly one or two per arm); most still settle
+    assert ok >= 0.9 * cases, ok
+
+
+def test_lcp_reports_an_unsettled_active_set():
+    a = jnp.asarray(_spd(np.random.default_rng(1), 5), jnp.float32)
+    b = -jnp.ones(5, jnp.float32)
+    _, settled_one = contact_solver.lcp(a, b, 1)  # one pass cannot confirm its own guess
+    _, settled = contact_solver.lcp(a, b, 8)
+    assert not bool(settled_one) and bool(settled)
+
+
+@pytest.fixture(scope="module")
+def pressing_states():
+    """Simple's model and a batch of states with arms curled onto the casing (live contacts)."""
+    cfg = scene.make_scene_config("simple")
+    m, idx = scene.build_model(cfg)
+    mx = mjx.put_model(m)
+    rng = np.random.default_rng(5)
+    cmd = rng.uniform(-1, 1, (BATCH,) + idx.command_limit.shape) * idx.command_limit
+    cmd[..., ::2] = np.abs(cmd[..., ::2])  # positive x-bends curl toward the casing
+    ctrl = jax.vmap(lambda c: scene.section_commands_to_ctrl(c, idx))(jnp.asarray(cmd, jnp.float32))
+
+    def run(u):
+        d = jax.vmap(lambda c: mjx.make_data(mx).replace(ctrl=c))(u)
+        d = jax.lax.fori_loop(0, WARM, lambda _, x: jax.vmap(lambda y: physics.step(mx, y))(x), d)
+        # the forward pass up to the solver, on which both solvers act
+        for f in (mjx_forward.fwd_position, mjx_forward.fwd_velocity, mjx_forward.fwd_actuation,
+                  mjx_forward.fwd_acceleration):  # fmt: skip
+            d = jax.vmap(lambda y, f=f: f(mx, y))(d)
+        return d
+
+    d = jax.jit(run)(ctrl)
+    assert int((np.asarray(d._impl.contact.dist) < 0).sum()) >= BATCH  # the solvers have work to do
+    return mx, d
+
+
+def test_exact_solver_is_the_lcp_optimum_and_the_converged_cg_answer(pressing_states):
+    mx, d = pressing_states
+    exact = jax.jit(jax.vmap(lambda y: contact_solver.solve(mx, y)))(d)
+    a, b, _ = jax.jit(jax.vmap(lambda y: contact_solver.contact_system(mx, y)))(d)
+    a, b, f = np.asarray(a), np.asarray(b), np.asarray(exact._impl.efc_force)
+    for k in range(BATCH):
+        want = brute_force_lcp(a[k], b[k])
+        np.testing.assert_allclose(f[k], want, rtol=1e-4, atol=1e-5 * (1 + np.abs(want).max()))
+    conv = mx.replace(opt=mx.opt.replace(iterations=200, tolerance=1e-12, ls_iterations=40))
+    cg = jax.jit(jax.vmap(lambda y: mjx_solver.solve(conv, y)))(d)
+    scale = np.abs(np.asarray(cg.qacc)).max()
+    np.testing.assert_allclose(np.asarray(exact.qacc), np.asarray(cg.qacc), rtol=0, atol=1e-2 * scale)
+    # and the scene's default CG-3 is much farther from that optimum than the exact solve
+    cg3 = jax.jit(jax.vmap(lambda y: mjx_solver.solve(mx, y)))(d)
+    err = lambda q: np.abs(np.asarray(q) - np.asarray(cg.qacc)).max()  # noqa: E731
+    assert err(exact.qacc) < err(cg3.qacc)
+
+
+def test_exact_solver_refuses_rows_it_does_not_solve():
+    cfg = scene.make_scene_config("simple", contact_condim=3)
+    m, _ = scene.build_model(cfg)
+    mx = mjx.put_model(m)
+    with pytest.raises(ValueError, match="frictionless contacts only"):
+        jax.eval_shape(lambda dd: physics.step(mx, dd, "exact"), mjx.make_data(mx))
+
+
+def test_straight_line_mass_matrix_routines_equal_mjx_and_float64(pressing_states):
+    mx, d = pressing_states
+    assert support.is_sparse(mx)  # simple: nv = 60, MJX's sparse layout
+    x = jnp.asarray(np.random.default_rng(2).normal(size=(BATCH, mx.nv)), jnp.float32)
+
+    def both(y, v):
+        ref, ours = smooth.factor_m(mx, y), mass_matrix.factor_m(mx, y)
+        return (ref._impl.qLD, ours._impl.qLD, smooth.solve_m(mx, ref, v), mass_matrix.solve_m(mx, ours, v),
+                support.mul_m(mx, y, v), mass_matrix.mul_m(mx, y, v), support.full_m(mx, y))  # fmt: skip
+
+    q_ref, q, s_ref, s, p_ref, p, full = (np.asarray(t) for t in jax.jit(jax.vmap(both))(d, x))
+    np.testing.assert_allclose(q, q_ref, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(p, p_ref, rtol=1e-6, atol=1e-6)
+    sc = np.abs(s_ref).max()
+    np.testing.assert_allclose(s, s_ref, rtol=1e-5, atol=1e-6 * sc)
+    x64, full = np.asarray(x, np.float64), full.astype(np.float64)
+    for k in range(BATCH):
+        np.testing.assert_allclose(p[k], full[k] @ x64[k], rtol=1e-4, atol=1e-5)
+        want = np.linalg.solve(full[k], x64[k])
+        np.testing.assert_allclose(s[k], want, rtol=0, atol=1e-4 * np.abs(want).max())
+
+
+def test_unrolled_mass_ops_are_traced_or_the_step_fails(pressing_states, monkeypatch):
+    mx, _ = pressing_states
+    d = mjx.make_data(mx)
+    jax.eval_shape(lambda dd: physics.step(mx, dd, "exact", "unrolled"), d)
+    monkeypatch.setattr(physics, "_mass_ops", lambda kind, calls: contextlib.nullcontext())
+    with pytest.raises(RuntimeError, match="did not call smooth.factor_m"):
+        jax.eval_shape(lambda dd: physics.step(mx, dd, "exact", "unrolled"), d)

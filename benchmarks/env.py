@@ -70,8 +70,8 @@ def _commands(index: scene.SceneIndex, batch: int, seed: int) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- MJX
-def lower_mjx(model: mujoco.MjModel, batch: int, steps: int, solver_loop: str = "unrolled",
-              mass_ops: str = "mjx"):  # fmt: skip
+def lower_mjx(model: mujoco.MjModel, batch: int, steps: int, solver_loop: str = "exact",
+              mass_ops: str = "auto"):  # fmt: skip
     """(lowered jit(scan(vmap(physics.step))) for [B] environments, its batched data maker, lower s)."""
     mx = mjx.put_model(model)
 

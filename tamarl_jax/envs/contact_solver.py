@@ -15,13 +15,20 @@ and a line search, and stops short of the optimum. At the optimum ``M (qacc - qa
 of size ``nefc``, and ``qacc = qacc_smooth + M^-1 J' f``. Here one sparse solve with ``nefc``
 right-hand sides gives ``M^-1 J'`` (the same sequence of tree levels as one solve), and the LCP (A is
 symmetric positive definite) is solved by the primal-dual active-set method: guess the set S of
-pushing contacts, solve ``A_SS f_S = -b_S`` with the others at zero, move every contact with
+pushing contacts, solve ``A_SS f_S = -b_S`` with the others at zero (a Cholesky solve written out
+entry by entry, :func:`spd_solve`), move every contact with
 ``f_i < 0`` out of S and every one with ``w_i < 0`` into it, repeat. When the set repeats, ``f`` is the
 exact optimum of MuJoCo's problem (float rounding aside), not an approximation of it: the same physics
 as a converged MuJoCo solver, at a fixed cost with no loop. ``passes`` bounds the repetitions (the
 scene's ``iterations``); :func:`lcp` also returns whether the set had settled, which
 ``benchmarks/contact_solver_probe.py`` counts on rollouts and the tests check against a float64
 brute-force reference and MJX's own CG run to convergence.
+
+Speed (one H100, batch 16384, ``benchmarks/RESULTS.md`` session 22): with a batched cuSOLVER Cholesky
+per pass and MJX's scatter-based ``solve_m`` this solve was no faster than CG-3 on ``simple`` (2.13M
+physics steps/s against 1.94M) and half as fast on ``complex`` (0.35M against 0.69M); with the
+Cholesky written out (:func:`spd_solve`) and the straight-line M routines of :mod:`.mass_matrix` it
+runs ``simple`` at 2.99M and ``complex`` at 0.83M.
 
 Rows that MJX pads for contacts out of range have ``J = 0`` and ``aref = 0``, so ``b = 0`` and their
 force stays 0. Models with other rows (limits, equalities, friction, condim > 1) are refused.
@@ -34,6 +41,29 @@ import jax.numpy as jnp
 import mujoco
 from mujoco import mjx
 from mujoco.mjx._src import smooth
+
+
+def spd_solve(a: jax.Array, r: jax.Array) -> jax.Array:
+    """``a^-1 r`` for a small symmetric positive definite ``a`` [n, n]: Cholesky written out entry by entry.
+
+    Straight-line code (n is static and small), so that XLA fuses it into elementwise work per
+    environment instead of calling a batched dense solver per pass.
+    """
+    n = r.shape[-1]
+    low: dict[tuple[int, int], jax.Array] = {}
+    for j in range(n):
+        s = a[..., j, j] - sum(low[j, k] * low[j, k] for k in range(j))
+        low[j, j] = jnp.sqrt(s)
+        inv = 1.0 / low[j, j]
+        for i in range(j + 1, n):
+            low[i, j] = (a[..., i, j] - sum(low[i, k] * low[j, k] for k in range(j))) * inv
+    y: list = []
+    for i in range(n):
+        y.append((r[..., i] - sum(low[i, k] * y[k] for k in range(i))) / low[i, i])
+    x: list = [None] * n
+    for i in reversed(range(n)):
+        x[i] = (y[i] - sum(low[k, i] * x[k] for k in range(i + 1, n))) / low[i, i]
+    return jnp.stack(x, axis=-1)
 
 
 def lcp(a: jax.Array, b: jax.Array, passes: int) -> tuple[jax.Array, jax.Array]:
@@ -50,7 +80,7 @@ def lcp(a: jax.Array, b: jax.Array, passes: int) -> tuple[jax.Array, jax.Array]:
     for _ in range(passes):
         m = active.astype(a.dtype)
         a_s = a * m[:, None] * m[None, :] + eye * (1.0 - m)
-        f = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(a_s), -b * m)
+        f = spd_solve(a_s, -b * m)
         w = a @ f + b
         nxt = jnp.where(active, f > 0, w < 0)
         settled = jnp.all(nxt == active)
@@ -97,4 +127,4 @@ def solve(m: mjx.Model, d: mjx.Data) -> mjx.Data:
     })  # fmt: skip
 
 
-__all__ = ["check_model", "contact_system", "lcp", "solve"]
+__all__ = ["check_model", "contact_system", "lcp", "solve", "spd_solve"]

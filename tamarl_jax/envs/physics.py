@@ -1,8 +1,17 @@
-"""One MJX physics step, with the constraint solver's iterations unrolled (``solver_loop="unrolled"``).
+"""One MJX physics step with the scene's constraint solver (``solver_loop``) and mass-matrix routines
+(``mass_ops``), swapped into MJX's pipeline while the step is traced.
 
-Why: MJX's CG/Newton solver (``mujoco.mjx._src.solver.solve``) runs its ``iterations`` in a
-``lax.while_loop`` that stops on a tolerance. Under ``vmap`` that loop runs until the slowest
-environment of the batch is done, masking the others, so a batch of thousands pays the full
+``solver_loop="exact"`` (default) replaces MJX's iterative solver by the exact contact-space solution of
+the same problem (:mod:`.contact_solver`; frictionless contacts only, which is all the scene has).
+``mass_ops="unrolled"`` (``"auto"``: on a GPU) replaces MJX's scatter-based sparse factor / solve /
+multiply by M with the same arithmetic written out per environment (:mod:`.mass_matrix`). Together, on
+one H100 at batch 16384: ``simple`` 2.99M physics steps/s against 1.94M for MJX's CG-3 with the
+unrolled loop below, ``complex`` 0.83M against 0.68M, with penetrations 2.6x (simple) to 5x (complex)
+shallower (``benchmarks/RESULTS.md``, session 22).
+
+``solver_loop="unrolled"``: MJX's CG/Newton solver (``mujoco.mjx._src.solver.solve``) runs its
+``iterations`` in a ``lax.while_loop`` that stops on a tolerance. Under ``vmap`` that loop runs until
+the slowest environment of the batch is done, masking the others, so a batch of thousands pays the full
 ``iterations`` at (almost) every step anyway; and on a GPU every trip of an XLA while loop ends the
 fusions around it and sends the predicate to the host. Tracing the same body ``iterations`` times in
 straight-line code, each trip applied only where the stock loop's condition still holds, computes the
@@ -11,17 +20,17 @@ and on one H100 (``simple``, batch 16384, 3 iterations) 1.96M against 1.21M phys
 GPU differences from ``mjx.step`` smaller than those a 1e-6 rad change of the initial joint positions
 makes over the same 20 steps (``benchmarks/solver_loop_probe.py``; ``benchmarks/RESULTS.md``).
 
-How: while ``mjx.step`` is traced, the name ``jax`` inside MJX's solver module is swapped for a view
-of jax whose ``lax.while_loop`` is the unrolled loop (everything else is jax itself), and swapped
-back afterwards. This touches a private MJX module, so it is checked: if a model with constraint rows
-and ``iterations > 1`` is traced and the solver never called ``while_loop`` (a changed MJX), the step
-raises instead of silently falling back; the pinned mujoco-mjx version is the one it was tested with.
+How: while ``mjx.step`` is traced, names inside MJX's modules are swapped (the solver module's ``jax``
+for a view whose ``lax.while_loop`` is the unrolled loop; the forward module's ``solver`` for a view
+whose ``solve`` is the exact one; ``smooth.factor_m``, ``smooth.solve_m`` and ``support.mul_m``), and
+swapped back afterwards. This touches private MJX modules, so it is checked: if a step with constraint
+rows is traced and the replacement was never called (a changed MJX), the step raises instead of
+silently falling back; the pinned mujoco-mjx version is the one it was tested with.
 ``solver_loop="while"`` is stock ``mjx.step``. ``"unrolled_all"`` also unrolls the line search's
 ``ls_iterations`` trips (MJX runs them as a ``scan`` of ``lax.cond``s, another XLA loop per solver
 iteration); equal on CPU to float32 rounding (at most 2.2e-8 rad after 40 steps: the straight-line
 code fuses differently); on one H100 it was 2% faster than ``"unrolled"`` on simple and no faster on
-complex, so it is not the default. ``"exact"`` replaces the iterative solver altogether by the exact
-contact-space solution of the same problem (:mod:`.contact_solver`; frictionless contacts only).
+complex.
 """
 
 from __future__ import annotations
@@ -147,13 +156,22 @@ def _mass_ops(kind: str, calls: list):
             smooth.factor_m, smooth.solve_m, support.mul_m = saved
 
 
-def step(model: mjx.Model, data: mjx.Data, solver_loop: str = "unrolled", mass_ops: str = "mjx") -> mjx.Data:
+def resolve_mass_ops(kind: str, backend: str | None = None) -> str:
+    """``"auto"`` is ``"unrolled"`` on a GPU (1.4x there) and ``"mjx"`` elsewhere (the straight-line code
+    is slower to compile and, on a CPU, to run); other values are checked and returned."""
+    if kind not in MASS_OPS:
+        raise ValueError(f"mass_ops must be one of {MASS_OPS}, got {kind!r}")
+    if kind != "auto":
+        return kind
+    return "unrolled" if (backend or jax.default_backend()) == "gpu" else "mjx"
+
+
+def step(model: mjx.Model, data: mjx.Data, solver_loop: str = "exact", mass_ops: str = "auto") -> mjx.Data:
     """``mjx.step(model, data)``, with the solver loop as ``solver_loop`` says and MJX's sparse
     mass-matrix routines as ``mass_ops`` says (module doc)."""
     if solver_loop not in SOLVER_LOOPS:
         raise ValueError(f"solver_loop must be one of {SOLVER_LOOPS}, got {solver_loop!r}")
-    if mass_ops not in MASS_OPS:
-        raise ValueError(f"mass_ops must be one of {MASS_OPS}, got {mass_ops!r}")
+    mass_ops = resolve_mass_ops(mass_ops)
     calls: list = []
     with _mass_ops(mass_ops, calls):
         out = _step(model, data, solver_loop)
@@ -196,4 +214,11 @@ def _step(model: mjx.Model, data: mjx.Data, solver_loop: str) -> mjx.Data:
     return out
 
 
-__all__ = ["MASS_OPS", "SOLVER_LOOPS", "step", "unrolled_while_loop", "unrolled_while_loop_scan"]
+__all__ = [
+    "MASS_OPS",
+    "SOLVER_LOOPS",
+    "resolve_mass_ops",
+    "step",
+    "unrolled_while_loop",
+    "unrolled_while_loop_scan",
+]

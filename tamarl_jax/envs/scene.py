@@ -46,12 +46,18 @@ on the 2-core CPU (batch 32, physics steps/s; numbers moved by ~10% with machine
 - All static collision geoms are capsules (capsule-capsule is MJX's closed-form primitive; boxes and
   cylinders go through the convex and SDF routines); the floor is not a contact geom by default
   (plane pairs skip any cull). Frictionless contacts (condim 1: one constraint row each).
-- Solver CG, 3 iterations: complex 2.5k (Newton, 1 iteration) -> 3.3k steps/s, simple 8.1k -> 10.4k;
-  Newton forms and factors an nv x nv Hessian (nv = 150 in complex). CG-3 matched converged Newton's
-  penetrations (max 11 mm under rate-limited pushing into the casing; Newton-1: 17 mm, CG-1: 73 mm).
-- The solver's iterations run unrolled rather than in MJX's while loop (``solver_loop``, :mod:`.physics`):
-  the same computation (bit-identical on CPU); on one H100 1.97M against 1.22M physics steps/s on
-  simple, 0.68M against 0.45M on complex.
+- Constraint solver (``solver_loop``, :mod:`.physics`): ``"exact"`` by default, the frictionless contact
+  problem solved exactly in contact space (:mod:`.contact_solver`: one multi-right-hand-side solve with
+  M and an active-set LCP of at most ``max_contact_points`` rows; ``iterations`` bounds its passes).
+  It is MuJoCo's own optimisation problem at its optimum, where CG-3 stops short of it
+  (``benchmarks/contact_solver_probe.py``). With MJX's sparse M routines written out per environment
+  (``mass_ops``, :mod:`.mass_matrix`, on a GPU by default) it ran on one H100 at batch 16384 at 2.99M
+  physics steps/s on simple (CG-3: 1.94M) and 0.83M on complex (CG-3: 0.68M); on the 2-core CPU, with
+  MJX's routines, 7.9k against 7.2k (simple, batch 128). ``"unrolled"`` is MJX's CG (3 iterations)
+  with its while loop traced in straight-line code, the same computation as stock (bit-identical on
+  CPU); on one H100 1.97M against stock's 1.22M physics steps/s on simple. CG-3 had been chosen over
+  Newton on the CPU (complex 2.5k steps/s with Newton-1 -> 3.3k, simple 8.1k -> 10.4k; Newton forms
+  and factors an nv x nv Hessian).
 - Euler, 10 ms step (the smallest step for MuJoCo's default 20 ms contact time constant), 5 substeps
   per 50 ms control step; joint damping integrated implicitly (``eulerdamp``). Explicit damping would
   be stable (``h * damping / armature <= 1.5 < 2``) and 7-8% faster on the H100, but its arm tips

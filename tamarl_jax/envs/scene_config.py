@@ -29,7 +29,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 SOLVER_LOOPS = ("unrolled", "unrolled_all", "while", "exact")  # how .physics.step runs the constraint solver
-MASS_OPS = ("mjx", "unrolled")  # MJX's sparse M routines as scatters, or straight-line (.mass_matrix)
+MASS_OPS = ("auto", "mjx", "unrolled")  # MJX's sparse M routines: scatters or straight-line (.mass_matrix)
 
 
 @dataclass(frozen=True)
@@ -123,11 +123,16 @@ class SceneConfig:
     solver: str = "CG"  # see the module doc of .scene for the measurements behind CG-3
     iterations: int = 3
     ls_iterations: int = 4
-    # "unrolled": the solver's iterations traced in straight-line code instead of MJX's while loop, the
-    # same computation, 1.6x the physics steps/s on an H100 (.physics module doc); "unrolled_all": the line
-    # search's trips too (+2% on simple, +0% on complex on an H100); "while": stock mjx.step
-    solver_loop: str = "unrolled"
-    mass_ops: str = "mjx"  # "unrolled": MJX's sparse factor/solve/multiply by M in straight-line code
+    # "exact" (default): the frictionless contact problem solved exactly in contact space, no iterations
+    # (.contact_solver); "unrolled": MJX's CG with its iterations traced in straight-line code instead of
+    # MJX's while loop, the same computation, 1.6x stock on an H100 (.physics module doc); "unrolled_all":
+    # the line search's trips too; "while": stock mjx.step. iterations bounds CG's iterations or, with
+    # "exact", the active-set passes.
+    solver_loop: str = "exact"
+    # MJX's sparse factor / solve / multiply by M: "unrolled" writes them out per environment (the same
+    # arithmetic; 1.4x the physics steps/s on an H100 with "exact", slower to compile and, on a CPU, to
+    # run), "mjx" keeps MJX's scatters, "auto" (default): "unrolled" on a GPU, "mjx" otherwise
+    mass_ops: str = "auto"
     jacobian: str = "auto"  # dense | sparse | auto (MJX: sparse when nv >= 60)
     eulerdamp: bool = True  # implicit joint damping in Euler (one more factorization of M per step)
     gravity: float = 0.0  # m/s^2; arms are taken as gravity-compensated (see module doc)

@@ -40,6 +40,17 @@ def _spd(rng, n):
     return q @ q.T + 0.05 * n * np.eye(n)
 
 
+def test_written_out_cholesky_solves_like_numpy():
+    rng = np.random.default_rng(4)
+    for n in (1, 5, 20):  # 20: complex's contact rows
+        a = np.stack([_spd(rng, n) for _ in range(8)])
+        r = rng.normal(size=(8, n))
+        x = np.asarray(jax.jit(jax.vmap(contact_solver.spd_solve))(jnp.asarray(a, jnp.float32),
+                                                                  jnp.asarray(r, jnp.float32)))  # fmt: skip
+        want = np.linalg.solve(a, r[..., None])[..., 0]
+        np.testing.assert_allclose(x, want, rtol=0, atol=2e-4 * np.abs(want).max(), err_msg=str(n))
+
+
 def test_lcp_matches_brute_force_on_random_spd_problems():
     rng = np.random.default_rng(0)
     n, cases = 6, 200

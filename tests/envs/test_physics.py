@@ -38,7 +38,7 @@ def simple_model():
 
 def test_unrolled_solver_equals_mjx_step_while_arms_press_on_the_casing(simple_model):
     cfg, mx, idx = simple_model
-    assert cfg.solver_loop == "unrolled" and cfg.iterations == 3  # the default this test stands for
+    assert cfg.iterations == 3  # the CG iterations this test stands for (the scene's default is "exact")
     rng = np.random.default_rng(3)
     cmd = (rng.uniform(-1, 1, (BATCH,) + idx.command_limit.shape) * idx.command_limit).astype(np.float32)
     d_while, depth_while = _rollout(mx, idx, cmd, "while")
@@ -84,7 +84,7 @@ def test_a_solver_that_no_longer_loops_is_an_error_not_a_silent_fallback(simple_
     )
     d = mjx.make_data(mx)
     with pytest.raises(RuntimeError, match="did not call jax.lax.while_loop while"):
-        jax.eval_shape(lambda dd: physics.step(mx, dd), d)
+        jax.eval_shape(lambda dd: physics.step(mx, dd, "unrolled"), d)
     with pytest.raises(RuntimeError, match="did not call jax.lax.while_loop or _while_loop_scan"):
         jax.eval_shape(lambda dd: physics.step(mx, dd, "unrolled_all"), d)
     jax.eval_shape(lambda dd: physics.step(mx, dd, "while"), d)  # stock mjx.step is unaffected
@@ -100,3 +100,10 @@ def test_unknown_solver_loop_is_rejected(simple_model):
         physics.step(mx, mjx.make_data(mx), "unrolled", "scatter")
     with pytest.raises(ValueError, match="mass_ops must be one of"):
         scene.make_scene_config("simple", mass_ops="dense")
+
+
+def test_auto_mass_ops_are_unrolled_on_a_gpu_only():
+    assert physics.resolve_mass_ops("auto", "gpu") == "unrolled"
+    assert physics.resolve_mass_ops("auto", "cpu") == "mjx"
+    assert physics.resolve_mass_ops("unrolled", "cpu") == "unrolled"
+    assert physics.resolve_mass_ops("auto") == ("unrolled" if jax.default_backend() == "gpu" else "mjx")

@@ -5,7 +5,8 @@ sets for the LCP, ``numpy.linalg`` for M), and MJX's own CG solver run to conver
 """
 
 import contextlib
-import itertools
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -18,21 +19,10 @@ from mujoco.mjx._src import solver as mjx_solver
 
 from tamarl_jax.envs import contact_solver, mass_matrix, physics, scene
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+from contact_solver_probe import brute_force_lcp  # noqa: E402  (float64 search over active sets)
+
 BATCH, WARM = 4, 30
-
-
-def brute_force_lcp(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The f >= 0 with w = a f + b >= 0 and f'w = 0, by trying every active set (float64)."""
-    a, b = a.astype(np.float64), b.astype(np.float64)
-    n, tol = len(b), 1e-9 * (1 + np.abs(b).max())
-    for r in range(n + 1):
-        for s in itertools.combinations(range(n), r):
-            s, f = list(s), np.zeros(n)
-            if s:
-                f[s] = np.linalg.solve(a[np.ix_(s, s)], -b[s])
-            if (f >= -tol).all() and (a @ f + b >= -tol).all():
-                return f
-    raise AssertionError("no complementary solution")
 
 
 def _spd(rng, n):

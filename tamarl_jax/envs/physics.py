@@ -133,9 +133,9 @@ def _exact_solver(calls: list):
 
 @contextlib.contextmanager
 def _mass_ops(kind: str, calls: list):
-    """While inside (``kind="unrolled"``), MJX's sparse M routines are those of :mod:`.mass_matrix`;
-    ``calls`` gets each one's name when it is traced."""
-    if kind == "mjx":
+    """While inside (``kind`` "unrolled", or "auto" on a GPU: :func:`resolve_mass_ops`), MJX's sparse M
+    routines are those of :mod:`.mass_matrix`; ``calls`` gets each one's name when it is traced."""
+    if resolve_mass_ops(kind) == "mjx":
         yield
         return
 

@@ -107,3 +107,11 @@ def test_auto_mass_ops_are_unrolled_on_a_gpu_only():
     assert physics.resolve_mass_ops("auto", "cpu") == "mjx"
     assert physics.resolve_mass_ops("unrolled", "cpu") == "unrolled"
     assert physics.resolve_mass_ops("auto") == ("unrolled" if jax.default_backend() == "gpu" else "mjx")
+    from mujoco.mjx._src import smooth
+
+    stock = smooth.factor_m
+    with physics._mass_ops("unrolled", []):
+        assert smooth.factor_m is not stock
+    assert smooth.factor_m is stock  # put back
+    with physics._mass_ops("auto", []):
+        assert (smooth.factor_m is stock) == (jax.default_backend() != "gpu")

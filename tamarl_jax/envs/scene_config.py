@@ -160,6 +160,11 @@ class SceneConfig:
         if self.solver_loop not in SOLVER_LOOPS:
             names = ", ".join(f"'{n}'" for n in SOLVER_LOOPS[:-1]) + f" or '{SOLVER_LOOPS[-1]}'"
             raise ValueError(f"solver_loop must be {names}, got {self.solver_loop!r}")
+        if self.solver_loop == "exact" and self.contact_condim != 1:
+            raise ValueError(
+                "solver_loop='exact' solves frictionless contacts only (contact_condim 1), got "
+                f"contact_condim {self.contact_condim}: use solver_loop='unrolled'"
+            )
         if self.mass_ops not in MASS_OPS:
             raise ValueError(f"mass_ops must be one of {MASS_OPS}, got {self.mass_ops!r}")
         if not (isinstance(self.obstacle_shift, int | float) and 0 <= self.obstacle_shift < math.inf):

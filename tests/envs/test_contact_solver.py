@@ -114,7 +114,9 @@ def test_exact_solver_is_the_lcp_optimum_and_the_converged_cg_answer(pressing_st
 
 
 def test_exact_solver_refuses_rows_it_does_not_solve():
-    cfg = scene.make_scene_config("simple", contact_condim=3)
+    with pytest.raises(ValueError, match="frictionless contacts only"):
+        scene.make_scene_config("simple", contact_condim=3)  # the config says so first
+    cfg = scene.make_scene_config("simple", contact_condim=3, solver_loop="unrolled")
     m, _ = scene.build_model(cfg)
     mx = mjx.put_model(m)
     with pytest.raises(ValueError, match="frictionless contacts only"):

@@ -6,8 +6,9 @@ the same problem (:mod:`.contact_solver`; frictionless contacts only, which is a
 ``mass_ops="unrolled"`` (``"auto"``: on a GPU) replaces MJX's scatter-based sparse factor / solve /
 multiply by M with the same arithmetic written out per environment (:mod:`.mass_matrix`). Together, on
 one H100 at batch 16384: ``simple`` 2.99M physics steps/s against 1.94M for MJX's CG-3 with the
-unrolled loop below, ``complex`` 0.83M against 0.68M, with penetrations 2.6x (simple) to 5x (complex)
-shallower (``benchmarks/RESULTS.md``, session 22).
+unrolled loop below, ``complex`` 0.83M against 0.68M, and contact forces at the optimum of MuJoCo's problem
+where CG-3 stopped far from it (``benchmarks/contact_solver_probe.py``; ``benchmarks/RESULTS.md``,
+session 22).
 
 ``solver_loop="unrolled"``: MJX's CG/Newton solver (``mujoco.mjx._src.solver.solve``) runs its
 ``iterations`` in a ``lax.while_loop`` that stops on a tolerance. Under ``vmap`` that loop runs until
@@ -95,6 +96,20 @@ def unrolled_while_loop_scan(cond_fun, body_fun, init_val, max_iter: int):
 
 
 @contextlib.contextmanager
+def _patched(module, **names):
+    """While inside, ``module``'s attributes ``names`` are replaced (under the lock), then put back."""
+    with _LOCK:
+        saved = {k: getattr(module, k) for k in names}
+        for k, v in names.items():
+            setattr(module, k, v)
+        try:
+            yield
+        finally:
+            for k, v in saved.items():
+                setattr(module, k, v)
+
+
+@contextlib.contextmanager
 def _unrolled_solver(n: int, calls: list, line_search: bool = False):
     """While inside, MJX's solver traces unrolled loops: its iterations, and with ``line_search`` also
     the trips of every line search. ``calls`` gets ``n`` per solver loop and ``"ls"`` per line search."""
@@ -103,15 +118,11 @@ def _unrolled_solver(n: int, calls: list, line_search: bool = False):
         calls.append("ls")
         return unrolled_while_loop_scan(*args)
 
-    with _LOCK:
-        saved_jax, saved_scan = _mjx_solver.jax, _mjx_solver._while_loop_scan
-        _mjx_solver.jax = _View(jax, lax=_View(jax.lax, while_loop=unrolled_while_loop(n, calls)))
-        if line_search:
-            _mjx_solver._while_loop_scan = line_search_scan
-        try:
-            yield
-        finally:
-            _mjx_solver.jax, _mjx_solver._while_loop_scan = saved_jax, saved_scan
+    names = dict(jax=_View(jax, lax=_View(jax.lax, while_loop=unrolled_while_loop(n, calls))))
+    if line_search:
+        names["_while_loop_scan"] = line_search_scan
+    with _patched(_mjx_solver, **names):
+        yield
 
 
 @contextlib.contextmanager
@@ -122,13 +133,8 @@ def _exact_solver(calls: list):
         calls.append("exact")
         return contact_solver.solve(m, d)
 
-    with _LOCK:
-        saved = _mjx_forward.solver
-        _mjx_forward.solver = _View(_mjx_solver, solve=solve)
-        try:
-            yield
-        finally:
-            _mjx_forward.solver = saved
+    with _patched(_mjx_forward, solver=_View(_mjx_solver, solve=solve)):
+        yield
 
 
 @contextlib.contextmanager
@@ -146,14 +152,9 @@ def _mass_ops(kind: str, calls: list):
 
         return wrapped
 
-    with _LOCK:
-        saved = smooth.factor_m, smooth.solve_m, support.mul_m
-        smooth.factor_m, smooth.solve_m = counted(mass_matrix.factor_m), counted(mass_matrix.solve_m)
-        support.mul_m = counted(mass_matrix.mul_m)
-        try:
-            yield
-        finally:
-            smooth.factor_m, smooth.solve_m, support.mul_m = saved
+    m_routines = dict(factor_m=counted(mass_matrix.factor_m), solve_m=counted(mass_matrix.solve_m))
+    with _patched(smooth, **m_routines), _patched(support, mul_m=counted(mass_matrix.mul_m)):
+        yield
 
 
 def resolve_mass_ops(kind: str, backend: str | None = None) -> str:

@@ -40,17 +40,23 @@ configs). ``others`` is the CPU cores that other processes kept busy while the c
 Every (scenario, batch) compiles five programs (and one reset per env variant): on the 2-core CPU the
 four with MJX physics take 20-40 s each, so ``--scenarios simple --batches 32`` takes about 2.5
 minutes and a default CPU run (three scenarios, larger programs) several times that. A default GPU
-run compiles 45 programs; split it by ``--scenarios`` / ``--batches`` where a command has a time limit.
+run compiles 45 programs; split it by ``--scenarios`` / ``--batches`` where a command has a time limit,
+or pass ``--compile-workers N``: every program of every case is then lowered first (from the carries'
+shapes) and compiled N at a time before any is timed (on a GPU host's 16 cores this turns a matrix
+of 100-150 s compiles into a few rounds of them), at the price of ``compile s`` measured under
+contention.
 """
 
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import datetime
 import importlib.metadata
 import json
 import os
 import platform
+import sys
 import time
 
 # isort: off
@@ -168,13 +174,25 @@ def topology_program(env, batch: int, steps: int):
 
 # --------------------------------------------------------------------------- timing
 class Program:
-    """One compiled program of a case: ``jit(run)`` with the carry donated, and its call times."""
+    """One compiled program of a case: ``jit(run)`` with the carry donated, and its call times.
 
-    def __init__(self, variant: str, run, carry, key, check):
+    Compiled from the carry's shapes alone (``abstract``), so that several programs can compile at
+    once before any state exists; ``warm(carry)`` then makes the first (untimed) call."""
+
+    def __init__(self, variant: str, run, abstract, key, check):
         t0 = time.perf_counter()
-        self.exe = jax.jit(run, donate_argnums=0).lower(carry, key).compile()
-        self.compile_s = time.perf_counter() - t0  # trace + lower + XLA compile
-        self.variant, self.check, self.times = variant, check, []
+        self.lowered = jax.jit(run, donate_argnums=0).lower(abstract, key)
+        self.lower_s = time.perf_counter() - t0  # trace + lower (holds the GIL)
+        self.variant, self.check, self.times, self.exe, self.out = variant, check, [], None, None
+
+    def compile(self) -> Program:
+        t0 = time.perf_counter()
+        self.exe = self.lowered.compile()
+        self.compile_s = self.lower_s + time.perf_counter() - t0  # trace + lower + XLA compile
+        self.lowered = None
+        return self
+
+    def warm(self, carry, key) -> None:
         self.out = jax.block_until_ready(self.exe(carry, key))  # warm-up
 
     def call(self) -> None:
@@ -210,33 +228,57 @@ def _finite(tree) -> bool:
     return bool(all(jnp.isfinite(x).all() for x in jax.tree.leaves(tree)))
 
 
-def bench_case(name: str, batch: int, envs: dict, variants, args, device: str) -> list[dict]:
-    """Compile every program of (scenario, batch), time them interleaved, return their rows."""
-    base, steps = envs["base"], args.steps
-    key = jax.random.key(args.seed + 1)
-    programs, s = [], None
+def _resets(env, batch: int, seed: int, abstract: bool):
+    """B reset states, or their shapes (``abstract``)."""
+    keys = jax.random.split(jax.random.key(seed), batch)
+    return jax.eval_shape(jax.vmap(env.reset), keys) if abstract else _fresh(env, batch, seed)
+
+
+def case_programs(batch: int, envs: dict, variants, args) -> list[tuple[Program, object]]:
+    """The lowered (not yet compiled) programs of (scenario, batch), each with a maker of its real
+    carry (called only when the case is timed, so that compiling many cases holds no states)."""
+    base, steps, seed = envs["base"], args.steps, args.seed
+    key = jax.random.key(seed + 1)
+    out = []
     if "physics" in variants:
-        s = _fresh(base, batch, args.seed)
-        carry = (s.data, s.info["prev_commands"])
+
+        def carry(abstract=False):
+            s = _resets(base, batch, seed, abstract)
+            return (s.data, s.info["prev_commands"])
+
         check = lambda out: _finite((out[0].qpos, out[0].qvel))
-        programs.append(Program("physics", physics_program(base, batch, steps), carry, key, check))
+        out.append((Program("physics", physics_program(base, batch, steps), carry(True), key, check), carry))
     if "topology" in variants:
-        s = _fresh(base, batch, args.seed)
-        lines = jax.jit(jax.vmap(lambda d: scene.centerlines(d, base.index)))(s.data)
         mask = scene.centerline_mask(base.index)
-        feats = jax.eval_shape(jax.vmap(lambda x: topology_features(x, mask)), lines)
-        carry = (lines, jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), feats))
+        lines_of = jax.vmap(lambda d: scene.centerlines(d, base.index))
+
+        def carry(abstract=False):
+            s = _resets(base, batch, seed, abstract)
+            lines = jax.eval_shape(lines_of, s.data) if abstract else jax.jit(lines_of)(s.data)
+            feats = jax.eval_shape(jax.vmap(lambda x: topology_features(x, mask)), lines)
+            return (lines, jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), feats))
+
         check = lambda out: _finite(out[1])
-        programs.append(Program("topology", topology_program(base, batch, steps), carry, key, check))
+        prog = Program("topology", topology_program(base, batch, steps), carry(True), key, check)
+        out.append((prog, carry))
     for variant in (v for v in ENV_VARIANTS if v in variants):
         env = envs[variant]
         check = lambda out: float(jnp.sum(out.metrics["nonfinite"])) == 0
-        programs.append(Program(variant, env_program(env, batch, steps), _fresh(env, batch, args.seed), key,
-                                check))  # fmt: skip
-    del s
+        carry = lambda abstract=False, env=env: _resets(env, batch, seed, abstract)
+        out.append((Program(variant, env_program(env, batch, steps), carry(True), key, check), carry))
+    return out
+
+
+def bench_case(name: str, batch: int, envs: dict, programs, args, device: str) -> list[dict]:
+    """Warm up the compiled programs of (scenario, batch), time them interleaved, return their rows."""
+    key = jax.random.key(args.seed + 1)
+    for p, carry in programs:
+        p.warm(carry(), key)
+    programs = [p for p, _ in programs]
     with OtherCPU() as other:
         time_interleaved(programs, args.repeats, args.min_time)
 
+    base, steps = envs["base"], args.steps
     substeps = base.cfg.scene.substeps
     best = {p.variant: min(p.times) for p in programs}
     t_phys, t_topo = best.get("physics"), best.get("topology")
@@ -253,9 +295,10 @@ def bench_case(name: str, batch: int, envs: dict, variants, args, device: str) -
             topology_share=t_topo / sec if env_row and t_topo else None,
             safety=envs[p.variant].cfg.safety.mode if env_row else None,
             other_cores=other.cores, finite=p.check(p.out[0]),
+            compile_workers=args.compile_workers,
         ))  # fmt: skip
         print(_row_line(rows[-1]), flush=True)
-    del programs
+        p.out = None
     return rows
 
 
@@ -292,6 +335,7 @@ def header(args, device: str) -> dict:
         repeats=args.repeats,
         min_time_s=args.min_time,
         compilation_cache=bool(args.cache),
+        compile_workers=args.compile_workers,
         overrides=args.overrides,
         full_hooks=FULL_HOOKS,
         loadavg_start=_loadavg(),
@@ -308,6 +352,12 @@ def main(argv=None) -> dict:
     ap.add_argument("--repeats", type=int, default=5 if gpu else 3, help="timed calls (best kept)")
     ap.add_argument("--min-time", type=float, default=1.0, help="more calls while their total is shorter")
     ap.add_argument("--cache", action="store_true", help="keep JAX's persistent compilation cache on")
+    ap.add_argument(
+        "--compile-workers",
+        type=int,
+        default=1,
+        help="programs compiled at a time (>1: all cases' programs compile before any is timed)",
+    )
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="EnvConfig overrides")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None, help="write {meta, rows} to this JSON file")
@@ -331,12 +381,30 @@ def main(argv=None) -> dict:
     )
     print(" ".join(f"{name:>{w}}" for name, w in COLUMNS), flush=True)
     rows = []
-    for name in args.scenarios:
-        envs = build_envs(name, args.variants, args.overrides)
-        for b in args.batches:
-            rows += bench_case(name, b, envs, args.variants, args, device)
-        _RESETS.clear()
-        del envs
+    if args.compile_workers > 1:  # every program of every case first, several compiling at a time
+        t_all = time.perf_counter()
+        cases = []
+        for name in args.scenarios:
+            envs = build_envs(name, args.variants, args.overrides)
+            cases += [(name, b, envs, case_programs(b, envs, args.variants, args)) for b in args.batches]
+        todo = [p for *_, progs in cases for p, _ in progs]
+        n, w = len(todo), args.compile_workers
+        print(f"# compiling {n} programs, {w} at a time", file=sys.stderr, flush=True)
+        with concurrent.futures.ThreadPoolExecutor(args.compile_workers) as pool:
+            list(pool.map(Program.compile, todo))
+        print(f"# compiled in {time.perf_counter() - t_all:.0f} s wall", file=sys.stderr, flush=True)
+        for name, b, envs, progs in cases:
+            rows += bench_case(name, b, envs, progs, args, device)
+    else:  # one case at a time: compile s is then each program's own, without contention
+        for name in args.scenarios:
+            envs = build_envs(name, args.variants, args.overrides)
+            for b in args.batches:
+                progs = case_programs(b, envs, args.variants, args)
+                for p, _ in progs:
+                    p.compile()
+                rows += bench_case(name, b, envs, progs, args, device)
+            _RESETS.clear()
+            del envs
     bad = [f"{r['scenario']}/{r['batch']}/{r['variant']}" for r in rows if not r["finite"]]
     if bad:
         print(f"# WARNING: non-finite state in {bad}", flush=True)

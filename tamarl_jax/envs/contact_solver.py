@@ -22,7 +22,11 @@ exact optimum of MuJoCo's problem (float rounding aside), not an approximation o
 as a converged MuJoCo solver, at a fixed cost with no loop. ``passes`` bounds the repetitions (the
 scene's ``iterations``); :func:`lcp` also returns whether the set had settled, which
 ``benchmarks/contact_solver_probe.py`` counts on rollouts and the tests check against a float64
-brute-force reference and MJX's own CG run to convergence.
+brute-force reference and MJX's own CG run to convergence. :func:`solve` records it in MJX's
+``solver_niter``: ``iterations`` where the set settled, ``iterations + 1`` where it had not (the
+forces are then the last pass's, clipped at zero, not the optimum); the environment counts those
+physics steps in its ``unsettled`` metric, so that a run says how often its contact forces were not
+exact.
 
 Speed (one H100, batch 16384, ``benchmarks/RESULTS.md`` session 22): with a batched cuSOLVER Cholesky
 per pass and MJX's scatter-based ``solve_m`` this solve was no faster than CG-3 on ``simple`` (2.13M
@@ -119,12 +123,20 @@ def solve(m: mjx.Model, d: mjx.Data) -> mjx.Data:
     """Stand-in for ``mjx._src.solver.solve``: qacc, qfrc_constraint and efc_force at the exact optimum."""
     check_model(m, d)
     a, b, minv_jt = contact_system(m, d)
-    f, _ = lcp(a, b, int(m.opt.iterations))
+    passes = int(m.opt.iterations)
+    f, settled = lcp(a, b, passes)
+    niter = jnp.where(settled, passes, passes + 1).astype(d._impl.solver_niter.dtype)
     return d.tree_replace({
         "qacc": d.qacc_smooth + minv_jt.T @ f,
         "qfrc_constraint": d._impl.efc_J.T @ f,
         "_impl.efc_force": f,
+        "_impl.solver_niter": niter,  # iterations + 1: the active set had not settled (module doc)
     })  # fmt: skip
 
 
-__all__ = ["check_model", "contact_system", "lcp", "solve", "spd_solve"]
+def unsettled(m: mjx.Model, d: mjx.Data) -> jax.Array:
+    """Bool: the last :func:`solve` on ``d`` ended with an unsettled active set (inexact forces)."""
+    return d._impl.solver_niter > m.opt.iterations
+
+
+__all__ = ["check_model", "contact_system", "lcp", "solve", "spd_solve", "unsettled"]

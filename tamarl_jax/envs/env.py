@@ -60,8 +60,8 @@ from flax import struct
 from jax import lax
 from mujoco import mjx
 
+from tamarl_jax.envs import contact_solver, observations, physics
 from tamarl_jax.envs import coordinator as co
-from tamarl_jax.envs import observations, physics
 from tamarl_jax.envs.config import EnvConfig, make_env_config
 from tamarl_jax.envs.observations import NonFiniteError, check_finite, report_nonfinite
 from tamarl_jax.envs.rewards import (
@@ -446,9 +446,13 @@ class MultiArmEnv:
 
         # ---- physics
         data = state.data.replace(ctrl=section_commands_to_ctrl(cmd, idx))
-        loop, ops = cfg.scene.solver_loop, cfg.scene.mass_ops
-        data = lax.fori_loop(0, cfg.scene.substeps, lambda _, d: physics.step(self.mjx_model, d, loop, ops),
-                             data)  # fmt: skip
+        loop, ops, mx = cfg.scene.solver_loop, cfg.scene.mass_ops, self.mjx_model
+
+        def substep(_, carry):
+            d, n = physics.step(mx, carry[0], loop, ops), carry[1]
+            return d, (n + contact_solver.unsettled(mx, d)) if loop == "exact" else n
+
+        data, unsettled = lax.fori_loop(0, cfg.scene.substeps, substep, (data, jnp.zeros((), jnp.int32)))
         if cfg.refresh_kinematics:
             data = mjx.kinematics(self.mjx_model, data)
 
@@ -558,6 +562,7 @@ class MultiArmEnv:
             nonfinite=nonfinite,
             max_linking=max_linking,
             waiting=waiting,
+            unsettled=unsettled,
         )
         if cfg.debug:
             jax.debug.callback(report_nonfinite, nonfinite, step_no)

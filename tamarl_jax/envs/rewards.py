@@ -71,7 +71,7 @@ AGENT_TERMS = (
     "release",
 )
 SHARED_TERMS = ("success", "braid")
-STEP_METRICS = ("entangled", "collisions", "interventions", "idle", "nonfinite")
+STEP_METRICS = ("entangled", "collisions", "interventions", "idle", "nonfinite", "unsettled")
 EPISODE_METRICS = ("steps", "entangled_steps", "collision_arm_steps", "intervention_arm_steps",
                    "idle_arm_steps", "idle_assigned_arm_steps", "pending_arm_steps", "non_generic_steps",
                    "processes_completed", "tasks_completed", "success", "makespan", "episode_return",
@@ -192,20 +192,21 @@ def compute_rewards(
 
 
 def update_metrics(acc, *, entangled, collided, would, idle, busy, pending, non_generic, adv, done, step_no,
-                   team, braid_length, nonfinite, max_linking, waiting) -> dict:  # fmt: skip
+                   team, braid_length, nonfinite, max_linking, waiting, unsettled=0) -> dict:  # fmt: skip
     """This step's metrics (float32 scalars) from the episode accumulators ``acc`` and the step's flags.
 
     Per arm [N]: ``collided``, ``would`` (would-be interventions), ``idle``, ``busy``, ``waiting``
     (held by the concurrency cap); scalars:
     ``entangled``, ``pending`` (some process pending at the step's start), ``non_generic``, ``done``,
     ``step_no`` (steps into the episode after this one), ``team`` (team reward), ``braid_length``,
-    ``nonfinite``, ``max_linking`` (the largest off-diagonal |Lk|); ``adv``: the step's
+    ``nonfinite``, ``max_linking`` (the largest off-diagonal |Lk|), ``unsettled`` (this step's
+    physics substeps whose exact contact solve had not settled); ``adv``: the step's
     :class:`~.coordinator.Advance`.
     """
     f = lambda x: jnp.asarray(x, jnp.float32)
     n = collided.shape[0]
     per_step = dict(entangled=f(entangled), collisions=f(jnp.sum(collided)), interventions=f(jnp.sum(would)),
-                    idle=f(jnp.sum(idle)), nonfinite=f(nonfinite))  # fmt: skip
+                    idle=f(jnp.sum(idle)), nonfinite=f(nonfinite), unsettled=f(unsettled))  # fmt: skip
     added = dict(
         steps=1.0,
         entangled_steps=per_step["entangled"],

@@ -126,6 +126,7 @@ class TrainLoop:
             stats = episode_sums(nxt, n)
             stats["team_reward"] = jnp.mean(nxt.team_reward)
             stats["nonfinite"] = jnp.sum(nxt.metrics["nonfinite"])
+            stats["unsettled"] = jnp.sum(nxt.metrics["unsettled"])
             return nxt, (tr, stats)
 
         es, (traj, stats) = jax.lax.scan(step, env_state, jax.random.split(key, self.rollout_steps))

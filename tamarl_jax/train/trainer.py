@@ -147,7 +147,7 @@ def chunk_record(cfg: tc.TrainConfig, metrics: dict, num_agents: int, wall: floa
     sums = {k: m[k].sum(axis=1) for k in SUM_KEYS}
     row = {f"train/{k}": v for k, v in study_metrics(sums, num_agents).items()}
     for k, v in m.items():
-        if k not in sums and k != "nonfinite":
+        if k not in sums and k not in ("nonfinite", "unsettled"):
             row[f"learn/{k}"] = v.mean(axis=1)
     if "coord_entropy" in m and "coord_decision_frac" in m:
         # The coordinator's entropy is 0 wherever it has one allowed choice (most arm-steps), so the mean
@@ -156,6 +156,8 @@ def chunk_record(cfg: tc.TrainConfig, metrics: dict, num_agents: int, wall: floa
         ent = m["coord_entropy"].mean(axis=1)
         row["learn/coord_entropy_per_decision"] = np.where(frac > 0, ent / np.maximum(frac, 1e-30), 0.0)
     row["train/nonfinite"] = m["nonfinite"].sum(axis=1)
+    # physics steps of the chunk whose exact contact solve had not settled (inexact forces; 0 for CG)
+    row["train/unsettled_solves"] = m["unsettled"].sum(axis=1)
     row["time/chunk_s"] = wall
     row["time/env_steps_per_s"] = cfg.seeds * cfg.updates_per_chunk * cfg.env_steps_per_update / wall
     return row

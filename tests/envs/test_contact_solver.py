@@ -152,3 +152,40 @@ def test_unrolled_mass_ops_are_traced_or_the_step_fails(pressing_states, monkeyp
     monkeypatch.setattr(physics, "_mass_ops", lambda kind, calls: contextlib.nullcontext())
     with pytest.raises(RuntimeError, match="did not call smooth.factor_m"):
         jax.eval_shape(lambda dd: physics.step(mx, dd, "exact", "unrolled"), d)
+
+
+def test_solve_records_unsettled_active_sets_in_solver_niter(pressing_states):
+    """solver_niter is iterations where lcp's active set settled and iterations + 1 where it had not."""
+    mx, d = pressing_states
+    # and the same states with random reference accelerations: harder problems, where one pass
+    # leaves sets unsettled (the live contacts alone mostly settle in one)
+    aref = np.asarray(d._impl.efc_aref)
+    noise = np.random.default_rng(3).normal(size=aref.shape) * (1 + np.abs(aref).max())
+    hard = d.tree_replace({"_impl.efc_aref": jnp.asarray(np.where(aref != 0, noise, 0.0), aref.dtype)})
+    d = jax.tree.map(lambda x, y: jnp.concatenate([x, y]), d, hard)
+    a, b, _ = jax.jit(jax.vmap(lambda y: contact_solver.contact_system(mx, y)))(d)
+    for passes in (1, 3):
+        mp = mx.replace(opt=mx.opt.replace(iterations=passes))
+        out = jax.jit(jax.vmap(lambda y, mp=mp: contact_solver.solve(mp, y)))(d)
+        _, settled = jax.jit(jax.vmap(lambda x, y, p=passes: contact_solver.lcp(x, y, p)))(a, b)
+        settled = np.asarray(settled)
+        niter = np.asarray(out._impl.solver_niter)
+        np.testing.assert_array_equal(niter, np.where(settled, passes, passes + 1))
+        flagged = jax.vmap(lambda y, mp=mp: contact_solver.unsettled(mp, y))(out)
+        np.testing.assert_array_equal(np.asarray(flagged), ~settled)
+        if passes == 1:
+            assert not settled.all() and settled.any()  # both outcomes occur: the check is not vacuous
+
+
+def test_env_counts_unsettled_contact_solves_per_substep(monkeypatch):
+    """The env's ``unsettled`` metric counts every substep whose solve reports an unsettled set."""
+    from tamarl_jax.envs import make_env
+
+    env = make_env("tiny", safety="off", num_initial_states=2)
+    s = env.reset(jax.random.key(0))
+    a = env.sample_action(jax.random.key(1))
+    assert env.cfg.scene.solver_loop == "exact" and env.cfg.scene.substeps > 1
+    monkeypatch.setattr(contact_solver, "unsettled", lambda m, d: jnp.asarray(True))
+    stepped = jax.jit(env.step)(s, a)  # traced while the patch holds
+    assert stepped.metrics["unsettled"].shape == ()
+    assert float(stepped.metrics["unsettled"]) == env.cfg.scene.substeps

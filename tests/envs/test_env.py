@@ -430,6 +430,8 @@ def test_rewards_sum_to_team_reward_and_metrics_accumulate(main):
     )
     assert (m["idle_arm_steps"] <= m["pending_arm_steps"]).all()
     assert (m["entangled"] <= 1).all() and (m["collisions"] <= 4).all()
+    subs = main["env"].cfg.scene.substeps
+    assert ((m["unsettled"] >= 0) & (m["unsettled"] <= subs)).all()  # substeps with an unsettled contact set
     # graded entanglement: running sums of the largest off-diagonal |Lk| and of the braid length
     lk = np.abs(tr["linking"][:, random_envs])
     off = ~np.eye(lk.shape[-1], dtype=bool)

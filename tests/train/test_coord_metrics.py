@@ -62,7 +62,7 @@ def test_coordinator_entropy_per_decision_is_reported():
     # Initial logits are near uniform (output scale 0.01): ln 2 per decision, 0 at forced steps.
     assert abs(float(m["coord_entropy"]) - 0.1 * np.log(2)) < 2e-3
     metrics = {k: np.asarray(v)[None, None] for k, v in m.items()}
-    for k in (*SUM_KEYS, "nonfinite"):
+    for k in (*SUM_KEYS, "nonfinite", "unsettled"):
         metrics[k] = np.zeros((1, 1))
     row = chunk_record(dataclasses.replace(tc.preset("ta_mappo", gpu=False), seeds=1), metrics, n, 1.0)
     assert abs(row["learn/coord_entropy_per_decision"][0] - np.log(2)) < 2e-2

@@ -19,6 +19,7 @@ compile seconds are the first call's.
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import dataclasses
 import json
 import time
@@ -49,7 +50,15 @@ def _best(fn, arg, repeats: int, carry) -> tuple[float, float, object]:
     return first, best, out
 
 
-def measure(algo: str, scenario: str, batch: int, rollout: int, updates: int, repeats: int) -> dict:
+def measure(
+    algo: str,
+    scenario: str,
+    batch: int,
+    rollout: int,
+    updates: int,
+    repeats: int,
+    parallel_compile: bool = False,
+) -> dict:
     cfg = dataclasses.replace(tc.preset(algo, scenario), seeds=1, num_envs=batch, rollout_steps=rollout,
                               updates=updates, updates_per_chunk=updates, progress=False)  # fmt: skip
     c = Compiled(cfg)
@@ -66,14 +75,22 @@ def measure(algo: str, scenario: str, batch: int, rollout: int, updates: int, re
         es, _ = jax.lax.scan(body, es, jax.random.split(k, steps))
         return es, key
 
-    env_fn = jax.jit(env_only)
+    env_fn, train_fn = jax.jit(env_only), c.chunk
     es = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(0), batch))
-    env_first, env_best, _ = _best(env_fn, (es, jax.random.key(1)), repeats, carry=lambda out: out)
     runner = c.init(seed_keys(cfg))
-    train_first, train_best, _ = _best(c.chunk, runner, repeats, carry=lambda out: out[0])
+    both_s = None
+    if parallel_compile:  # both programs compile at once (each first call then only runs)
+        t = time.perf_counter()
+        lowered = (env_fn.lower((es, jax.random.key(1))), train_fn.lower(runner))
+        with concurrent.futures.ThreadPoolExecutor(2) as pool:
+            env_fn, train_fn = pool.map(lambda lo: lo.compile(), lowered)
+        both_s = time.perf_counter() - t
+    env_first, env_best, _ = _best(env_fn, (es, jax.random.key(1)), repeats, carry=lambda out: out)
+    train_first, train_best, _ = _best(train_fn, runner, repeats, carry=lambda out: out[0])
     env_rate, train_rate = batch * steps / env_best, batch * steps / train_best
     return dict(algo=algo, scenario=scenario, batch=batch, rollout=rollout, updates=updates,
                 env_compile_s=env_first - env_best, train_compile_s=train_first - train_best,
+                parallel_compile_s=both_s,
                 env_steps_per_s=env_rate, train_steps_per_s=train_rate, ratio=train_rate / env_rate,
                 device=str(jax.devices()[0].device_kind), jax=jax.__version__)  # fmt: skip
 
@@ -87,6 +104,9 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--rollout", type=int, default=32)
     ap.add_argument("--updates", type=int, default=4 if gpu else 2, help="updates per timed chunk")
     ap.add_argument("--repeats", type=int, default=3 if gpu else 2)
+    ap.add_argument("--parallel-compile", action="store_true",
+                    help="compile the environment and training programs at once (then 'compile s' is "
+                         "the wall time of both, under contention)")  # fmt: skip
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     print(f"# {jax.devices()[0].device_kind}, jax {jax.__version__}; {args.updates} updates x {args.rollout} "
@@ -97,10 +117,20 @@ def main(argv=None) -> list[dict]:
     for algo in args.algos:
         for scenario in args.scenarios:
             for b in args.batches:
-                r = measure(algo, scenario, b, args.rollout, args.updates, args.repeats)
+                r = measure(
+                    algo,
+                    scenario,
+                    b,
+                    args.rollout,
+                    args.updates,
+                    args.repeats,
+                    parallel_compile=args.parallel_compile,
+                )
                 rows.append(r)
                 rates = f"{r['env_steps_per_s']:>12,.0f} {r['train_steps_per_s']:>13,.0f} {r['ratio']:>6.2f}"
                 comp = f"{r['env_compile_s']:>10.1f} / {r['train_compile_s']:.1f}"
+                if r["parallel_compile_s"] is not None:
+                    comp = f"{r['parallel_compile_s']:>10.1f} (both at once)"
                 print(f"{algo:>9} {scenario:>8} {b:>6} {rates} {comp}", flush=True)
     if args.json:
         with open(args.json, "w") as f:

@@ -62,7 +62,7 @@ sweep) for kv in ${SWEEP_SETS:-jacobian=dense eulerdamp=false iterations=1}; do 
         stage "sweep_$kv" "${T_SWEEP:-60}" python3 $B/env.py --engines mjx --scenarios ${SWEEP_S:-simple} \
           --batches ${ENV_B:-16384} --contacts on --repeats 3 --set "$kv" --json "$OUT/sweep_${kv//=/_}.json"
       done ;;
-trainbench) stage trainbench "${T_TB:-200}" python3 $B/train.py --algos ${TB_A:-ta_mappo mappo} --scenarios simple \
+trainbench) stage trainbench "${T_TB:-200}" python3 $B/train.py --algos ${TB_A:-ta_mappo mappo} --scenarios simple ${TB_ARGS:-} \
        --batches ${TB_B:-1024} --rollout 64 --updates 2 --repeats 2 --json "$OUT/train.json" ;;
 determinism) stage determinism "${T_DET:-400}" python3 $B/determinism.py --algo ${DET_A:-ta_mappo} \
        --scenario ${DET_S:-simple_arc} --updates ${DET_UPD:-20} --updates-per-chunk 10 --repeats 2 \

@@ -15,7 +15,9 @@ One control step (``scene.control_dt``, 50 ms by default):
    scaled by ``fault_gain`` (in ``"rate"`` mode their per-step change); then the safety layer
    (:func:`~.safety.safety_filter`, skipped when its mode is ``off``) with the current topology.
 3. ``ctrl`` from the section commands; ``scene.substeps`` physics steps (:func:`~.physics.step`:
-   ``mjx.step`` with the solver's iterations unrolled, ``scene.solver_loop``) in a ``lax.fori_loop``.
+   ``mjx.step`` with the contact problem solved as ``scene.solver_loop`` says, exactly by default,
+   and the M routines of ``scene.mass_ops``) in a ``lax.fori_loop``, which also counts the substeps
+   whose exact solve did not settle (``metrics["unsettled"]``).
 4. Positions: after ``mjx.step`` the kinematics (``xpos``, ``site_xpos``) and contacts belong to the
    qpos *before* the last integration, i.e. they lag ``qpos`` by one physics step (10 ms of a 50 ms
    control step). We use them as they are (consistent with each other and with ``data.contact``) and

@@ -192,7 +192,7 @@ def compute_rewards(
 
 
 def update_metrics(acc, *, entangled, collided, would, idle, busy, pending, non_generic, adv, done, step_no,
-                   team, braid_length, nonfinite, max_linking, waiting, unsettled=0) -> dict:  # fmt: skip
+                   team, braid_length, nonfinite, max_linking, waiting, unsettled) -> dict:  # fmt: skip
     """This step's metrics (float32 scalars) from the episode accumulators ``acc`` and the step's flags.
 
     Per arm [N]: ``collided``, ``would`` (would-be interventions), ``idle``, ``busy``, ``waiting``

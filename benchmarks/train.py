@@ -89,7 +89,9 @@ def measure(
     train_first, train_best, _ = _best(train_fn, runner, repeats, carry=lambda out: out[0])
     env_rate, train_rate = batch * steps / env_best, batch * steps / train_best
     return dict(algo=algo, scenario=scenario, batch=batch, rollout=rollout, updates=updates,
-                env_compile_s=env_first - env_best, train_compile_s=train_first - train_best,
+                # with parallel_compile the first calls only run: the compile time is both_s alone
+                env_compile_s=None if parallel_compile else env_first - env_best,
+                train_compile_s=None if parallel_compile else train_first - train_best,
                 parallel_compile_s=both_s,
                 env_steps_per_s=env_rate, train_steps_per_s=train_rate, ratio=train_rate / env_rate,
                 device=str(jax.devices()[0].device_kind), jax=jax.__version__)  # fmt: skip
@@ -128,8 +130,9 @@ def main(argv=None) -> list[dict]:
                 )
                 rows.append(r)
                 rates = f"{r['env_steps_per_s']:>12,.0f} {r['train_steps_per_s']:>13,.0f} {r['ratio']:>6.2f}"
-                comp = f"{r['env_compile_s']:>10.1f} / {r['train_compile_s']:.1f}"
-                if r["parallel_compile_s"] is not None:
+                if r["parallel_compile_s"] is None:
+                    comp = f"{r['env_compile_s']:>10.1f} / {r['train_compile_s']:.1f}"
+                else:
                     comp = f"{r['parallel_compile_s']:>10.1f} (both at once)"
                 print(f"{algo:>9} {scenario:>8} {b:>6} {rates} {comp}", flush=True)
     if args.json:

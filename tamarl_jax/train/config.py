@@ -140,7 +140,7 @@ def preset(algo: str, scenario: str = "simple", gpu: bool | None = None) -> Trai
         # Off-policy: every update writes num_envs x rollout_steps transitions and takes
         # gradient_steps SGD steps. CPU: 512 transitions and 64 steps of batch 256 per update, small
         # networks (a smoke-sized run like MAPPO's). GPU: 8192 transitions and 128 steps of batch 1024
-        # per update (not yet tuned on a GPU).
+        # per update (its sizes not tuned; MASAC's learning values below measured on one).
         if gpu:
             size = dict(num_envs=512, rollout_steps=16, updates=300, updates_per_chunk=10, eval_episodes=256)
             sizes = dict(network="M", batch_size=1024, gradient_steps=128, buffer_capacity=262_144,
@@ -149,6 +149,16 @@ def preset(algo: str, scenario: str = "simple", gpu: bool | None = None) -> Trai
             size = {}
             sizes = dict(network="S", batch_size=256, gradient_steps=64, buffer_capacity=16_384,
                          critical_capacity=4096, learning_starts=1024)  # fmt: skip
+        if cls is MASACConfig:
+            # Measured (benchmarks/RESULTS.md): with the study's learning rates (1e-4), gamma 0.99,
+            # tau 0.005 and init_alpha 0.1, MASAC completed 0.65 of 4 tasks on `simple_arc` at the
+            # GPU preset's 2.46M steps per seed and no episode (session 21, older physics); with
+            # these values 3.79 of 4 and 84% of evaluation episodes (session 24; 3 seeds each, and
+            # on the CPU 1.6-2.2 training tasks against 0-0.9, two seeds). The reasons, measured on
+            # the CPU (experiments/README.md): the initial temperature keeps the policy near uniform
+            # for ~7k gradient steps, and the critic's level settles on a 1/(tau (1 - gamma))
+            # gradient-step scale. MADDPG keeps the study's values: these did not make it learn.
+            sizes |= dict(gamma=0.95, tau=0.02, actor_lr=3e-4, critic_lr=3e-4, init_alpha=0.01)
         learner = cls(**switches, **sizes)
     return TrainConfig(
         algo=algo, scenario=scenario, safety="active" if ta else "monitor", learner=learner, **size

@@ -45,7 +45,9 @@ returned state holds the *reset* episode's ``data``, ``obs``, ``global_state`` a
 initial physics, zero task state, step counter 0, empty braid word), chosen by a ``jnp.where``
 tree-select; but ``reward``, ``team_reward``, ``done``, ``truncated`` and ``metrics`` are those of the
 finished step and episode, and ``info["final_obs"]`` / ``info["final_global_state"]`` hold the
-observation the episode ended in (bootstrap from it on truncation). The next ``step`` restarts the
+observation the episode ended in (bootstrap from it on truncation), as ``info["executed_action"]``
+holds the step's executed action (the agents' commands where the safety layer replaced nothing, else
+:func:`~.scene.executed_action` of what it applied). The next ``step`` restarts the
 episode accumulators of ``metrics`` from zero.
 
 Metrics (definitions in :mod:`.rewards`), the ``info`` dict and the observation layout: see
@@ -85,6 +87,7 @@ from tamarl_jax.envs.scene import (
     build_model,
     centerline_mask,
     centerlines,
+    executed_action,
     section_commands_to_ctrl,
     tip_positions,
 )
@@ -356,6 +359,7 @@ class MultiArmEnv:
             letters=jnp.zeros((st.num_agents * (st.num_agents - 1) // 2,), jnp.int32),
             non_generic=jnp.zeros((), bool),
             prev_commands=self.cache_commands[i],
+            executed_action=jnp.zeros(self.cache_commands[i].shape, jnp.float32),
             assign_shaping=jnp.zeros((st.num_agents,), jnp.float32),
             target_pos=target_pos,
             obstacle_pos=obstacle_pos,
@@ -445,6 +449,12 @@ class MultiArmEnv:
             cmd, would, suppressed, waiting = out.commands, out.would_intervene, out.suppressed, out.waiting
         else:
             would = suppressed = waiting = jnp.zeros((st.num_agents,), bool)
+        replaced = (suppressed | waiting) if cfg.safety.mode == "active" else jnp.zeros_like(would)
+        executed = jnp.where(
+            replaced[:, None],
+            executed_action(cfg.command_mode, cmd, prev, st.limit, st.rate, gain),
+            jnp.clip(action.commands, -1.0, 1.0),
+        )
 
         # ---- physics
         data = state.data.replace(ctrl=section_commands_to_ctrl(cmd, idx))
@@ -530,6 +540,7 @@ class MultiArmEnv:
             letters=letters,
             non_generic=non_generic,
             prev_commands=cmd,
+            executed_action=executed,
             # kept while the same assignment goes on (not completed, released or replaced)
             assign_shaping=jnp.where(
                 (ts_new.arm_task == ts.arm_task) & ~adv.process_completed & ~released, earned, 0.0
@@ -577,6 +588,7 @@ class MultiArmEnv:
         sel = lambda a, b: jnp.where(finished, a, b)
         new_info = jax.tree.map(sel, {**fresh.info, "reward_terms": terms}, info)
         new_info["final_obs"], new_info["final_global_state"] = obs, gs
+        new_info["executed_action"] = executed  # the finished step's, like final_obs
         return stepped.replace(
             data=jax.tree.map(sel, fresh.data, data),
             obs=sel(fresh.obs, obs),

@@ -480,6 +480,24 @@ def applied_commands(mode: str, action: jax.Array, prev: jax.Array, limit, rate,
     return cmd if gain is None else cmd * gain  # a fault weakens the arm
 
 
+def executed_action(mode: str, commands: jax.Array, prev: jax.Array, limit, rate, gain=None) -> jax.Array:
+    """The action in [-1, 1] that :func:`applied_commands` turns into ``commands`` from ``prev``.
+
+    Why: where the safety layer replaced an arm's command, this is what the arm did instead (a hold is
+    0 in ``"rate"`` mode), for learners that replay executed rather than commanded actions. Exact where
+    that action lies in [-1, 1] (a retract of more than one step's rate is clipped) and, in
+    ``"absolute"`` mode, where the change stayed within the rate limit. 0 on padding (``limit`` 0).
+    """
+    c = jnp.asarray(commands, jnp.float32)
+    if mode == "rate":
+        scale = rate if gain is None else rate * gain
+        a = (c - prev) / jnp.where(scale > 0, scale, 1.0)
+    else:
+        scale = limit if gain is None else limit * gain
+        a = c / jnp.where(scale > 0, scale, 1.0)
+    return jnp.where(limit > 0, jnp.clip(a, -1.0, 1.0), 0.0)
+
+
 def section_commands_to_ctrl(commands: jnp.ndarray, index: SceneIndex) -> jnp.ndarray:
     """Section commands [..., N, C] (rad, per section and axis) -> actuator ctrl [..., nu].
 
@@ -520,6 +538,7 @@ __all__ = [
     "SceneConfig",
     "SceneIndex",
     "applied_commands",
+    "executed_action",
     "build_mjcf",
     "build_model",
     "centerline_mask",

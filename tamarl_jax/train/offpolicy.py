@@ -8,8 +8,10 @@ Both learners follow the same plan, so that the loop of :mod:`.loop` drives them
   transitions into the replay memory held in the learner state and then takes ``gradient_steps``
   SGD steps, each on a fresh sample (:func:`make_update`).
 - A transition holds the observation and agent-specific global state, the section commands the actors
-  gave (before the environment's rate limit and safety layer; with hierarchical control also the
-  coordinator choice), each arm's reward and topological cost,
+  gave (before the environment's rate limit and safety layer; or, with ``replay_action="executed"``,
+  those the arms carried out: where the active safety layer replaced a command, the action that
+  applied its replacement; with hierarchical control also the coordinator choice), each arm's
+  reward and topological cost,
   the *true* successor (the environment auto-resets: ``info["final_obs"]`` and
   ``info["final_global_state"]`` hold the state the step reached), and ``done`` (termination: cuts the
   bootstrap) apart from ``truncated`` (a time limit: bootstrap through it).
@@ -90,6 +92,11 @@ class OffPolicyConfig:
     reward: str = "agent"  # "agent": each arm's own reward; "team": the team reward for every arm
     obs_norm: bool = True  # running statistics of the stored observations, applied at use
     clipped_double_q: bool = True  # twin critics, the smaller in targets; off: one critic
+    # The commands a transition stores: "commanded", what the actors gave; "executed", the
+    # environment's info["executed_action"] (where the active safety layer replaced an arm's command,
+    # the action that applied the replacement), so that the critic is not shown a command the arm
+    # never carried out. Untested on a GPU: which helps TA learners is open (benchmarks/RESULTS.md).
+    replay_action: str = "commanded"
     # --- TA component 1: topology awareness
     topology: bool = False
     topo_coef: float = 0.5  # weight of the cost critic subtracted in the actors' objective
@@ -130,6 +137,7 @@ class OffPolicyConfig:
             activation=tuple(ACTIVATIONS),
             kernel_init=KERNEL_INITS,
             reward=("agent", "team"),
+            replay_action=("commanded", "executed"),
         )
         for k, valid in choices.items():
             if getattr(self, k) not in valid:
@@ -353,15 +361,16 @@ def make_record(spec: Spec, cfg: OffPolicyConfig):
     """``record`` of the Learner interface: one stored transition per environment (module doc)."""
 
     def record(state, env_state, action, extras, next_env_state):
-        del state, action  # the executed commands and choice come in ``extras``
+        del state, action  # the actors' commands and choice come in ``extras``
         cost = step_cost(next_env_state, spec.n, cfg.cost_entangled, cfg.cost_intervention)
+        cmd = extras["cmd"] if cfg.replay_action == "commanded" else next_env_state.info["executed_action"]
         reward = next_env_state.reward
         if cfg.reward == "team":
             reward = jnp.broadcast_to(next_env_state.team_reward[..., None], reward.shape)
         info = next_env_state.info
         return dict(
             now=spec.pack(env_state.obs, env_state.global_state),
-            cmd=extras["cmd"],
+            cmd=cmd,
             choice=extras["choice"],
             reward=reward,
             cost=cost,

@@ -202,6 +202,7 @@ def main():
                 obs_finite=jnp.all(jnp.isfinite(new.obs), axis=(1, 2)),
                 final_differs=jnp.any(info["final_obs"] != new.obs, axis=(1, 2)),
                 commands=action.commands,
+                executed=info["executed_action"],
             )
             return new, rec
 
@@ -253,6 +254,7 @@ def aux():
                 waiting=new.info["waiting"],
                 would=new.info["would_intervene"],
                 prev_commands=new.info["prev_commands"],
+                executed=new.info["executed_action"],
                 fault=new.info["fault"],
                 commands=action.commands,
                 assign=action.assign,
@@ -295,7 +297,7 @@ def test_shapes_and_dtypes(main):
     shapes = dict(step=(), task_start=(t,), task_end=(t,), letters=(n * (n - 1) // 2,), non_generic=(),
                   prev_commands=(n, c), target_pos=(len(env.index.target_pos), 3), fault=(n,), cache_index=(),
                   collision=(n,), collision_kind=(n, 3), progressing=(n,), idle=(n,), would_intervene=(n,),
-                  suppressed=(n,), waiting=(n,), decision_point=(), final_obs=(n, o),
+                  suppressed=(n,), waiting=(n,), decision_point=(), final_obs=(n, o), executed_action=(n, c),
                   final_global_state=(n, g))  # fmt: skip
     for k, shape in shapes.items():
         chex.assert_shape(info[k], (BATCH, *shape))
@@ -491,6 +493,8 @@ def test_monitor_counts_would_be_interventions_without_changing_commands(main):
     np.testing.assert_allclose(tr["prev_commands"][1:, random_envs], prev + np.clip(want - prev, -rate, rate),
                                atol=1e-6)  # fmt: skip
     assert tr["would"][:, random_envs].sum() > 0  # random motion trips the (monitoring) safety layer
+    # nothing was replaced, so the executed action is the commanded one (clipped), reset or not
+    np.testing.assert_array_equal(tr["executed"], np.clip(tr["commands"], -1, 1))
     np.testing.assert_array_equal(tr["metrics"]["interventions"], tr["would"].sum(-1))
 
 
@@ -504,6 +508,19 @@ def test_active_safety_replaces_commands_and_counts(aux):
     held = rec["prev_commands"][:, ok][would]
     if env.cfg.safety.replacement == "hold":
         np.testing.assert_allclose(held, prev[would], atol=1e-6)
+    # info["executed_action"]: the commands where nothing was replaced; where the layer held an arm,
+    # the action that applies the hold (0: the mode is "rate"); applied again, it gives what was applied
+    ex, cmd = rec["executed"][:, ok], np.clip(rec["commands"][:, ok], -1, 1)
+    np.testing.assert_array_equal(ex[~would], cmd[~would])
+    assert env.cfg.command_mode == "rate" and env.cfg.safety.replacement == "hold"
+    assert np.abs(cmd[would]).max() > 0.1  # the held arms had asked to move
+    np.testing.assert_array_equal(ex[would], 0.0)
+    from tamarl_jax.envs.scene import applied_commands
+
+    st, gain_of = env._st, np.where(rec["fault"][:, ok, :, None], env.cfg.fault_gain, 1.0)
+    going = rec["step"][:, ok] > 0  # not auto-reset: info["prev_commands"] is this step's
+    again = applied_commands("rate", ex, prev, np.asarray(st.limit), np.asarray(st.rate), gain_of)
+    np.testing.assert_allclose(np.asarray(again)[going], rec["prev_commands"][:, ok][going], atol=1e-5)
     assert (rec["metrics"]["intervention_arm_steps"][:, ok] > 0).any()
     # waiting_arm_steps accumulates the concurrency cap's holds, a part of the interventions
     m, wait = rec["metrics"]["waiting_arm_steps"][:, ok], rec["waiting"][:, ok].sum(-1)
@@ -663,6 +680,37 @@ def test_command_modes_absolute_and_rate():
     np.testing.assert_allclose(weak, absolute * gain, atol=1e-7)
     with pytest.raises(ValueError, match="command_mode"):
         make_env_config("simple", command_mode="velocity")
+
+
+def test_executed_action_inverts_applied_commands():
+    """``executed_action`` is the action that ``applied_commands`` turns into the given commands: a
+    round trip reproduces them in both modes, with and without a fault; a hold is 0 in rate mode and
+    the previous bend / limit in absolute mode; padding gives 0; a retract beyond one step's rate clips."""
+    from tamarl_jax.envs.scene import applied_commands, executed_action
+
+    rng = np.random.default_rng(4)
+    limit = np.array([[2.0, 2.0, 0.0], [1.8, 1.8, 1.8]], np.float32)
+    rate = np.array([[0.075], [0.15]], np.float32)
+    prev = (rng.uniform(-0.9, 0.9, (2, 3)) * limit).astype(np.float32)
+    pad = limit == 0
+    for gain in (None, np.array([[0.5], [1.0]], np.float32)):
+        a = np.where(pad, 0.0, rng.uniform(-1, 1, (2, 3))).astype(np.float32)
+        cmd = applied_commands("rate", a, prev, limit, rate, gain)
+        back = np.asarray(executed_action("rate", cmd, prev, limit, rate, gain))
+        np.testing.assert_allclose(back, a, atol=2e-5)
+        np.testing.assert_allclose(applied_commands("rate", back, prev, limit, rate, gain), cmd, atol=1e-6)
+        # absolute mode: exact where the wanted change is within the rate limit
+        near = np.clip(prev / np.where(pad, 1, limit) + rng.uniform(-0.02, 0.02, (2, 3)), -1, 1)
+        cmd = applied_commands("absolute", np.where(pad, 0.0, near), prev, limit, rate, gain)
+        back = np.asarray(executed_action("absolute", cmd, prev, limit, rate, gain))
+        again = applied_commands("absolute", back, prev, limit, rate, gain)
+        np.testing.assert_allclose(again, cmd, atol=1e-6)
+    hold = np.asarray(executed_action("rate", prev, prev, limit, rate))
+    np.testing.assert_array_equal(hold, np.zeros_like(prev))
+    held = np.asarray(executed_action("absolute", prev, prev, limit, rate))
+    np.testing.assert_allclose(held, np.where(pad, 0.0, prev / np.where(pad, 1, limit)), atol=1e-7)
+    far = np.asarray(executed_action("rate", prev - 10 * rate, prev, limit, rate))  # a long retract
+    np.testing.assert_array_equal(far, np.where(pad, 0.0, -1.0))
 
 
 # --------------------------------------------------------------------------- NaN checks and errors

@@ -644,6 +644,37 @@ def test_packed_storage_rebuilds_the_global_state(env_greedy):
     np.testing.assert_array_equal(rebuilt_gs, gs)
 
 
+@pytest.mark.parametrize("cls", [MASACConfig, MADDPGConfig])
+def test_replay_action_switch_stores_the_commanded_or_the_executed_commands(env_greedy, cls):
+    """``replay_action``: a transition stores the actors' commands, or the environment's
+    ``info["executed_action"]`` (here arm 0 held: 0); nothing else in the transition changes."""
+    spec, b = op.Spec(cls(), env_greedy), 3
+    k1, k2, k3 = jax.random.split(jax.random.key(0), 3)
+    obs = jax.random.normal(k1, (b, spec.n, spec.o_size))
+    shared = jax.random.normal(k2, (b, spec.g_shared))
+    gs = jnp.concatenate([jnp.broadcast_to(shared[:, None], (b, spec.n, spec.g_shared)), obs], -1)
+    cmd, choice = spec.random_action(obs, k3)
+    executed = cmd.at[:, 0].set(0.0)
+    per_arm, per_env, no = jnp.full((b, spec.n), 0.1), jnp.full((b,), 0.2), jnp.zeros((b,), bool)
+    metrics = dict(interventions=per_env, collisions=per_env, braid_length=per_env, entangled=per_env)
+    now = SimpleNamespace(obs=obs, global_state=gs, done=no, truncated=no, metrics=metrics)
+    terms = dict(linking=per_arm, writhe=per_arm, collision=per_arm, braid=per_env)
+    info = dict(reward_terms=terms, final_obs=obs + 1, final_global_state=gs + 1, executed_action=executed)
+    nxt = SimpleNamespace(reward=per_arm, team_reward=per_env, done=no, truncated=no, metrics=metrics,
+                          info=info)  # fmt: skip
+    rows = {}
+    for mode in ("commanded", "executed"):
+        record = op.make_record(spec, cls(replay_action=mode))
+        rows[mode] = jax.device_get(record(None, now, None, dict(cmd=cmd, choice=choice), nxt))
+    np.testing.assert_array_equal(rows["commanded"]["cmd"], cmd)
+    np.testing.assert_array_equal(rows["executed"]["cmd"], executed)
+    assert np.abs(np.asarray(cmd[:, 0])).max() > 0  # the two differ, so the check above can fail
+    rest = lambda r: {k: v for k, v in r.items() if k != "cmd"}
+    jax.tree.map(np.testing.assert_array_equal, rest(rows["commanded"]), rest(rows["executed"]))
+    with pytest.raises(ValueError, match="replay_action"):
+        cls(replay_action="shielded")
+
+
 @pytest.mark.parametrize("algo", ["masac", "maddpg", "ta_masac", "ta_maddpg"])
 def test_presets_parse_and_round_trip(algo):
     cls = MASACConfig if "masac" in algo else MADDPGConfig

@@ -4,14 +4,15 @@ On the CPU every run of a command gives identical numbers (tests/train). On a GP
 command differed from the first chunk on (benchmarks/RESULTS.md, session 21): XLA's autotuner picks
 kernels by timing, and some reductions use atomics. This script measures that, and what a flag set
 such as ``--xla_gpu_deterministic_ops=true`` changes and costs. Each flag set (appended to
-``XLA_FLAGS``; ``""`` for none) trains ``--repeats`` times, each in its own process (XLA reads its
+``XLA_FLAGS``; ``none`` for none, flags named without their leading ``--``, which argparse would
+take for options of this script) trains ``--repeats`` times, each in its own process (XLA reads its
 flags when its backend starts); every numeric value of every record of ``metrics.jsonl`` is
 compared with the first repeat's. JAX's persistent compilation cache is off in those processes
 unless ``--cache``: with it, later repeats load the first one's executables, autotuning included, so
 only run-time sources (atomics) remain.
 
     python benchmarks/determinism.py --algo ta_mappo --scenario simple_arc --updates 20 \
-        --updates-per-chunk 10 --flags "" "--xla_gpu_deterministic_ops=true" --json det.json
+        --updates-per-chunk 10 --flags none xla_gpu_deterministic_ops=true --json det.json
 
 Columns: ``equal`` (every value of every record bit-equal to repeat 0's), ``first diff`` (the first
 record's step where some value differs, and the key), ``max rel diff`` (the largest relative
@@ -69,6 +70,12 @@ def compare(base: list[dict], other: list[dict]) -> dict:
     return dict(equal=first is None, first_diff=first or "-", max_rel_diff=worst)
 
 
+def flag_set(spec: str) -> str:
+    """``"a=1 b=2"`` -> ``"--a=1 --b=2"``; ``"none"`` or ``""`` -> ``""``."""
+    names = [] if spec.strip() in ("", "none") else spec.split()
+    return " ".join("--" + n.lstrip("-") for n in names)
+
+
 def train_once(args, flags: str, root: Path) -> tuple[list[dict], float, float, str]:
     """One run in a fresh process: (records, median steps/s after the first chunk, wall s, device)."""
     env = dict(os.environ)
@@ -98,7 +105,8 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--updates-per-chunk", type=int, default=10)
     ap.add_argument("--eval-episodes", type=int, default=4)
     ap.add_argument("--repeats", type=int, default=2)
-    ap.add_argument("--flags", nargs="+", default=[""], help='XLA flag sets, each one string ("" for none)')
+    sets = 'XLA flag sets, each one string of names without "--" ("none" for none)'
+    ap.add_argument("--flags", nargs="+", default=["none"], type=flag_set, help=sets)
     ap.add_argument("--train-args", nargs=argparse.REMAINDER, default=[], help="more train arguments (last)")
     keep = "keep JAX_COMPILATION_CACHE_DIR: later repeats load the first one's executables"
     ap.add_argument("--cache", action="store_true", help=keep)

@@ -45,8 +45,8 @@ returned state holds the *reset* episode's ``data``, ``obs``, ``global_state`` a
 initial physics, zero task state, step counter 0, empty braid word), chosen by a ``jnp.where``
 tree-select; but ``reward``, ``team_reward``, ``done``, ``truncated`` and ``metrics`` are those of the
 finished step and episode, and ``info["final_obs"]`` / ``info["final_global_state"]`` hold the
-observation the episode ended in (bootstrap from it on truncation), as ``info["executed_action"]``
-holds the step's executed action (the agents' commands where the safety layer replaced nothing, else
+observation the episode ended in (bootstrap from it on truncation), and ``info["executed_action"]``
+the step's executed action (the agents' commands where the safety layer replaced nothing, else
 :func:`~.scene.executed_action` of what it applied). The next ``step`` restarts the
 episode accumulators of ``metrics`` from zero.
 

@@ -1,6 +1,8 @@
-"""Diagnostic of MASAC (issue #5): a short CPU training of the off-policy preset with the learner's
-statistics per chunk (temperature, policy entropy, Q, critic loss), then three checks of what the
-trained learner does, on rollouts of fresh episodes:
+"""Diagnostic of MASAC and MADDPG (issue #5): a short CPU training of the off-policy preset with the
+learner's statistics per chunk (temperature, policy entropy, Q, critic loss; for MADDPG also the
+actors' commands on 1024 replayed observations: mean |tanh|, mean |pre-tanh|, share beyond 0.99),
+then three checks of what the trained learner does, on rollouts of fresh episodes (MADDPG: the
+"stochastic" policy is the deterministic one plus the exploration noise, and alpha is 0):
 
 1. Does the critic track returns? Q_i(s_t, a_t) of the executed actions of the stochastic policy
    against the Monte-Carlo soft return of the same episode
@@ -14,6 +16,7 @@ trained learner does, on rollouts of fresh episodes:
    random commands.
 
     python experiments/diag_offpolicy.py --minutes 8 [--learner init_alpha=0.01 ...] [--env k=v ...]
+    python experiments/diag_offpolicy.py --algo maddpg --max-chunks 20 [--learner output_reg=0 ...]
 """
 
 import argparse
@@ -29,6 +32,8 @@ import numpy as np
 from tamarl_jax.envs.env import Action
 from tamarl_jax.train import config as tc
 from tamarl_jax.train import offpolicy as op
+from tamarl_jax.train import replay as rp
+from tamarl_jax.train.maddpg import build_maddpg
 from tamarl_jax.train.masac import build_masac
 from tamarl_jax.train.trainer import Compiled, seed_keys
 
@@ -71,7 +76,25 @@ env = c.env
 runner = c.init(seed_keys(cfg))
 t0 = time.time()
 chunks = 0
-LEARN = ("alpha", "entropy", "q_mean", "target_mean", "critic_loss", "at_bound", "grad_steps")
+LEARN = ("alpha", "entropy", "q_mean", "target_mean", "critic_loss", "actor_loss", "at_bound", "grad_steps")
+ddpg = a.algo.endswith("maddpg")
+if ddpg:
+    _, dparts = build_maddpg(lc, env)
+
+    @jax.jit
+    def actor_stats(ls, key):
+        """The current actors' commands on 1024 replayed observations (seed 0); ``cmd_state_std``: the
+        std over those observations of each command entry (0: the same command in every state)."""
+        items, _, _ = rp.sample_replay(ls.replay, key, 1024, 0)
+        b = op.prepare_batch(dparts["spec"], dparts["prep"], ls, items)
+        cmd, _, _, pre = dparts["forward"](ls.actor.params, b["obs"], b["raw_obs"])
+        m = jnp.broadcast_to(dparts["spec"].act_mask, pre.shape)
+        mean = lambda x: jnp.sum(jnp.where(m, x, 0.0)) / jnp.sum(m)
+        return dict(abs_cmd=mean(jnp.abs(cmd)), abs_pre=mean(jnp.abs(pre)), sat099=mean(jnp.abs(cmd) > 0.99),
+                    abs_stored_cmd=mean(jnp.abs(items["cmd"])),
+                    cmd_state_std=mean(jnp.broadcast_to(jnp.std(cmd, axis=0), pre.shape)))  # fmt: skip
+
+
 while time.time() - t0 < a.minutes * 60 and chunks < a.max_chunks:
     runner, m = c.chunk(runner)
     chunks += 1
@@ -82,20 +105,26 @@ while time.time() - t0 < a.minutes * 60 and chunks < a.max_chunks:
     learn = {k: round(float(np.mean(m[k][..., -1])), 4) for k in LEARN if k in m}
     steps = chunks * cfg.updates_per_chunk * cfg.env_steps_per_update
     team = float(np.mean(m["team_reward_per_step"]))
+    if ddpg:
+        st = actor_stats(jax.tree.map(lambda x: x[0], runner.learner), jax.random.key(chunks))
+        learn.update({k: round(float(v), 4) for k, v in st.items()})
     print(
         f"chunk {chunks} t={time.time() - t0:.0f}s steps={steps} episodes={ep:.0f} tasks/ep={tasks:.3f} "
         f"ret/ep={ret:.1f} team_r/step={team:.3f} {learn}"
     )
     sys.stdout.flush()
-if a.no_checks or not a.algo.endswith("masac") or lc.hierarchy:
+if a.no_checks or lc.hierarchy:
     sys.exit(0)
 
 # ------------------------------------------------------------------------------------- the checks
 ls = jax.tree.map(lambda x: x[0], runner.learner)
-_, parts = build_masac(lc, env)
+parts = dparts if ddpg else build_masac(lc, env)[1]
 spec, prep = parts["spec"], parts["prep"]
 critic_net = op.make_critic_nets(spec, lc)
-alpha = jnp.exp(ls.temperature.params["log_alpha"])  # [N]
+if ddpg:
+    alpha = jnp.zeros((env.num_agents,))
+else:
+    alpha = jnp.exp(ls.temperature.params["log_alpha"])  # [N]
 sl = env.obs_layout.slices()
 B, L, R = a.eval_envs, env.cfg.max_steps, 16
 mask = spec.act_mask
@@ -116,12 +145,21 @@ def rollout(key, mode):
     def body(es, k):
         ka, kb, kc = jax.random.split(k, 3)
         obs_n, _ = prep(ls.obs_stats, ls.gs_stats, es.obs, es.global_state)
-        mean, log_std, _ = parts["dist"](ls.actor.params, obs_n, es.obs)
-        det = jnp.where(mask, jnp.tanh(mean), 0.0)
-        sto, _ = op.sample_action(mean, log_std, jax.random.normal(ka, mean.shape), mask, True)
+        if ddpg:
+            det, _, _, mean = parts["forward"](ls.actor.params, obs_n, es.obs)
+            eps = lc.exploration_noise * jax.random.normal(ka, det.shape)
+            sto = jnp.where(mask, jnp.clip(det + eps, -1.0, 1.0), 0.0)
+            log_std = jnp.full_like(mean, jnp.log(max(lc.exploration_noise, 1e-6)))  # for "std" only
+        else:
+            mean, log_std, _ = parts["dist"](ls.actor.params, obs_n, es.obs)
+            det = jnp.where(mask, jnp.tanh(mean), 0.0)
+            sto, _ = op.sample_action(mean, log_std, jax.random.normal(ka, mean.shape), mask, True)
         rnd = spec.random_action(es.obs, kb)[0]
         cmd = jnp.stack([det, sto, jnp.zeros_like(det), rnd])[mode]
-        logp = op.tanh_gaussian_logp(cmd, mean, log_std, mask)
+        if ddpg:
+            logp = jnp.zeros(cmd.shape[:-1])
+        else:
+            logp = op.tanh_gaussian_logp(cmd, mean, log_std, mask)
         q = q_rows(es.obs, es.global_state, op.shared_rows(cmd))
         own = jax.random.uniform(kc, (R,) + cmd.shape, minval=-1.0, maxval=1.0) * mask
         q_r = jax.vmap(lambda o: q_rows(es.obs, es.global_state, op.joint_rows(o, cmd)))(own)  # [R, B, N]
@@ -137,6 +175,7 @@ def rollout(key, mode):
             tasks=nxt.metrics["tasks_completed"],
             std=jnp.sum(jnp.where(mask, jnp.exp(log_std), 0.0), -1) / n_act,
             absmean=jnp.sum(jnp.where(mask, jnp.abs(det), 0.0), -1) / n_act,
+            abspre=jnp.sum(jnp.where(mask, jnp.abs(mean), 0.0), -1) / n_act,
             absrate=jnp.sum(jnp.abs(cmd), -1) / n_act,
             sat_cmd=jnp.sum((jnp.abs(cmd) > 0.9) & mask, -1) / n_act,
             sat_mean=jnp.sum((jnp.abs(det) > 0.9) & mask, -1) / n_act,
@@ -208,10 +247,11 @@ for mode, name in enumerate(("deterministic", "stochastic", "zero", "uniform")):
         out.update(
             alpha=[float(x) for x in np.asarray(alpha)],
             entropy_per_arm=[round(float(-r["logp"][live][:, i].mean()), 3) for i in range(env.num_agents)],
-            target_entropy=[float(x) for x in np.asarray(parts["target_entropy"])],
+            target_entropy=[float(x) for x in np.asarray(parts["target_entropy"])] if not ddpg else None,
             max_entropy_uniform=[round(float(x * np.log(2)), 3) for x in spec.active_dims],
             policy_std_pre_tanh=round(float(r["std"][live].mean()), 3),
             abs_tanh_mean=round(float(r["absmean"][live].mean()), 3),
+            abs_pre_tanh_mean=round(float(r["abspre"][live].mean()), 3),
             Q_std_over_own_random_cmd=round(float(r["q_rand_std"][live].mean()), 4),
             Q_det_minus_Q_random_mean=round(float((r["q_det"] - r["q_rand_mean"])[live].mean()), 4),
             Q_std_over_own_random_cmd_busy=round(float(r["q_rand_std"][busy].mean()), 4),

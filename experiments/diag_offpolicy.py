@@ -113,7 +113,7 @@ while time.time() - t0 < a.minutes * 60 and chunks < a.max_chunks:
         f"ret/ep={ret:.1f} team_r/step={team:.3f} {learn}"
     )
     sys.stdout.flush()
-if a.no_checks or lc.hierarchy:
+if a.no_checks or not (a.algo.endswith("masac") or ddpg) or lc.hierarchy:
     sys.exit(0)
 
 # ------------------------------------------------------------------------------------- the checks

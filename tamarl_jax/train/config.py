@@ -157,8 +157,15 @@ def preset(algo: str, scenario: str = "simple", gpu: bool | None = None) -> Trai
             # on the CPU 1.6-2.2 training tasks against 0-0.9, two seeds). The reasons, measured on
             # the CPU (experiments/README.md): the initial temperature keeps the policy near uniform
             # for ~7k gradient steps, and the critic's level settles on a 1/(tau (1 - gamma))
-            # gradient-step scale. MADDPG keeps the study's values: these did not make it learn.
+            # gradient-step scale.
             sizes |= dict(gamma=0.95, tau=0.02, actor_lr=3e-4, critic_lr=3e-4, init_alpha=0.01)
+        else:
+            # MADDPG: the same four values alone left it at 0.93 of 4 tasks (session 24, GPU), and
+            # exploration noise 0.5 alone at 0 (CPU); together they learned 0.9-1.3 training tasks
+            # per episode at 51-102k CPU steps in both seeds tried, where the preset, either change
+            # alone and output_reg 0 gave 0 (noise 0.3 with the four values: 0.51; one seed each,
+            # experiments/README.md, "What stops MADDPG"). Not yet run on a GPU.
+            sizes |= dict(gamma=0.95, tau=0.02, actor_lr=3e-4, critic_lr=3e-4, exploration_noise=0.5)
         learner = cls(**switches, **sizes)
     return TrainConfig(
         algo=algo, scenario=scenario, safety="active" if ta else "monitor", learner=learner, **size

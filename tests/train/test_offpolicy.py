@@ -690,10 +690,10 @@ def test_presets_parse_and_round_trip(algo):
     assert tc.from_dict(json.loads(json.dumps(tc.to_dict(cfg)))) == cfg
     gpu = tc.preset(algo, gpu=True)
     assert gpu.learner.network == "M" and gpu.num_envs * gpu.rollout_steps <= gpu.learner.buffer_capacity
-    for size in (gpu, tc.preset(algo, gpu=False)):  # MASAC's measured values, MADDPG the study's
-        fast = (0.95, 0.02, 3e-4, 3e-4) if cls is MASACConfig else (0.99, 0.005, 1e-4, 1e-4)
-        assert (size.learner.gamma, size.learner.tau, size.learner.actor_lr, size.learner.critic_lr) == fast
-        assert cls is not MASACConfig or size.learner.init_alpha == 0.01
+    for size in (gpu, tc.preset(algo, gpu=False)):  # the measured values (config.preset says where)
+        lc = size.learner
+        assert (lc.gamma, lc.tau, lc.actor_lr, lc.critic_lr) == (0.95, 0.02, 3e-4, 3e-4)
+        assert lc.init_alpha == 0.01 if cls is MASACConfig else lc.exploration_noise == 0.5
 
 
 def test_learner_fields_follow_the_algorithm_and_bad_values_fail():

@@ -449,12 +449,10 @@ class MultiArmEnv:
             cmd, would, suppressed, waiting = out.commands, out.would_intervene, out.suppressed, out.waiting
         else:
             would = suppressed = waiting = jnp.zeros((st.num_agents,), bool)
-        replaced = (suppressed | waiting) if cfg.safety.mode == "active" else jnp.zeros_like(would)
-        executed = jnp.where(
-            replaced[:, None],
-            executed_action(cfg.command_mode, cmd, prev, st.limit, st.rate, gain),
-            jnp.clip(action.commands, -1.0, 1.0),
-        )
+        executed = jnp.clip(action.commands, -1.0, 1.0)
+        if cfg.safety.mode == "active":  # only the active layer replaces commands
+            undo = executed_action(cfg.command_mode, cmd, prev, st.limit, st.rate, gain)
+            executed = jnp.where((suppressed | waiting)[:, None], undo, executed)
 
         # ---- physics
         data = state.data.replace(ctrl=section_commands_to_ctrl(cmd, idx))

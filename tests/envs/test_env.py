@@ -517,9 +517,10 @@ def test_active_safety_replaces_commands_and_counts(aux):
     np.testing.assert_array_equal(ex[would], 0.0)
     from tamarl_jax.envs.scene import applied_commands
 
-    st, gain_of = env._st, np.where(rec["fault"][:, ok, :, None], env.cfg.fault_gain, 1.0)
+    lim, rate = env.index.command_limit, env.index.max_bend_rate[:, None] * env.cfg.scene.control_dt
+    gain_of = np.where(rec["fault"][:, ok, :, None], env.cfg.fault_gain, 1.0)
     going = rec["step"][:, ok] > 0  # not auto-reset: info["prev_commands"] is this step's
-    again = applied_commands("rate", ex, prev, np.asarray(st.limit), np.asarray(st.rate), gain_of)
+    again = applied_commands("rate", ex, prev, lim, rate, gain_of)
     np.testing.assert_allclose(np.asarray(again)[going], rec["prev_commands"][:, ok][going], atol=1e-5)
     assert (rec["metrics"]["intervention_arm_steps"][:, ok] > 0).any()
     # waiting_arm_steps accumulates the concurrency cap's holds, a part of the interventions

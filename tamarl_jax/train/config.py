@@ -142,7 +142,13 @@ def preset(algo: str, scenario: str = "simple", gpu: bool | None = None) -> Trai
         # networks (a smoke-sized run like MAPPO's). GPU: 8192 transitions and 128 steps of batch 1024
         # per update (its sizes not tuned; MASAC's learning values below measured on one).
         if gpu:
-            size = dict(num_envs=512, rollout_steps=16, updates=300, updates_per_chunk=10, eval_episodes=256)
+            # A checkpoint every 10 chunks: the state holds the replay memory (2.8-3.5 GB for 3 seeds
+            # on `simple_arc`), and a synchronous save takes ~10 s (benchmarks/checkpoint.py, 2-core
+            # host; 8-11 s per save inferred from session 25's H200 run times) against 2.1 s of compute
+            # per chunk (H200, one run alone): saving every chunk spent most of a run's wall time on
+            # checkpoints (benchmarks/RESULTS.md). A crash now loses at most 9 chunks (~20 s of GPU).
+            size = dict(num_envs=512, rollout_steps=16, updates=300, updates_per_chunk=10, eval_episodes=256,
+                        checkpoint_every=10)  # fmt: skip
             sizes = dict(network="M", batch_size=1024, gradient_steps=128, buffer_capacity=262_144,
                          critical_capacity=65_536, learning_starts=16_384)  # fmt: skip
         else:
@@ -164,7 +170,9 @@ def preset(algo: str, scenario: str = "simple", gpu: bool | None = None) -> Trai
             # exploration noise 0.5 alone at 0 (CPU); together they learned 0.9-1.3 training tasks
             # per episode at 51-102k CPU steps in both seeds tried, where the preset, either change
             # alone and output_reg 0 gave 0 (noise 0.3 with the four values: 0.51; one seed each,
-            # experiments/README.md, "What stops MADDPG"). Not yet run on a GPU.
+            # experiments/README.md, "What stops MADDPG"). On a GPU (session 25, 3 seeds, 2.46M
+            # steps per seed): 3.83 of 4 tasks and 88% evaluation success, against 0.93 and 0% with
+            # the four values alone (session 24).
             sizes |= dict(gamma=0.95, tau=0.02, actor_lr=3e-4, critic_lr=3e-4, exploration_noise=0.5)
         learner = cls(**switches, **sizes)
     return TrainConfig(

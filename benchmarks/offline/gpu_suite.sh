@@ -4,6 +4,9 @@
 #
 #     STAGES="info topo ncu kernels env envstep parts physweep phases solverloop sweep trainbench determinism runs" bash benchmarks/offline/gpu_suite.sh
 #
+# BG_STAGES="determinism" runs those stages at the same time as STAGES (sharing the GPU: no timings
+# from either then), for measurements whose numbers do not depend on speed.
+#
 # Needs the site tarball of pack_site.sh at $SITE_TAR (default .whl/site.tar.xz) unless the packages
 # are installed. Stage settings are environment variables (defaults in the case arms below), e.g.
 # T_ENV=150 ENV_S=complex ENV_STEPS=20 for a short `complex` physics stage, UPD=100 for the runs.
@@ -26,7 +29,7 @@ stage() {  # stage NAME LIMIT_S CMD...
   echo "=== $name rc=$? end at $(el)s" | tee -a "$LOG"
 }
 B=benchmarks
-for s in ${STAGES:-info env envstep parts trainbench}; do case $s in
+run_stage() { local s=$1; case $s in
 info) stage info 60 bash -c 'nvidia-smi -L; nproc; python3 -c "import sys, jax, mujoco, flax; print(sys.version); print(jax.__version__, mujoco.__version__, flax.__version__, jax.devices())"' ;;
 env) stage env "${T_ENV:-200}" python3 $B/env.py --scenarios ${ENV_S:-simple complex} --batches ${ENV_B:-16384} \
        --contacts on --compile-workers 4 --c-threads "$(nproc)" --steps "${ENV_STEPS:-100}" \
@@ -75,7 +78,7 @@ runs) # ALGOS entries are ALGO or LABEL=ALGO; a label's own arguments come from 
       # 99% busy); two off-policy runs 95k against 72-75k.
       # RESUME=1 continues a label's unfinished run under RUN_ROOT (kept while the machine stays warm).
       # Everything a run wrote but its checkpoints comes back as $OUT/runs_${RUNS_TAG:-runs}.tar.gz.
-      root=${RUN_ROOT:-/tmp/runs}; labs=()
+      root=${RUN_ROOT:-/tmp/runs}; labs=(); pids=()
       for spec in ${ALGOS:-ta_mappo mappo}; do
         a=${spec#*=}; lab=${spec%%=*}; extra="ARGS_$lab"; labs+=("$lab")
         d=$(ls -d "$root/$lab/$a"-* 2>/dev/null | tail -1)
@@ -87,13 +90,19 @@ runs) # ALGOS entries are ALGO or LABEL=ALGO; a label's own arguments come from 
                --run-root "$root/$lab" --no-progress ${RUN_ARGS:-} ${!extra:-})
         fi
         if [ "${PARALLEL:-0}" = 1 ]; then
-          stage "run_$lab" "${T_RUN:-270}" "${cmd[@]}" > >(sed -u "s/^/[$lab] /") &
+          stage "run_$lab" "${T_RUN:-270}" "${cmd[@]}" > >(sed -u "s/^/[$lab] /") & pids+=($!)
         else
           stage "run_$lab" "${T_RUN:-270}" "${cmd[@]}"
         fi
       done
-      wait
+      [ ${#pids[@]} -eq 0 ] || wait "${pids[@]}"  # these runs only, not BG_STAGES
       (cd "$root" && tar czf "$OUT/runs_${RUNS_TAG:-runs}.tar.gz" --ignore-failed-read --exclude=checkpoints "${labs[@]}") ;;
 *) echo "unknown stage $s" | tee -a "$LOG" ;;
-esac; done
+esac; }
+# BG_STAGES run in the background beside STAGES and are waited for before the script ends: a process
+# left running when the device call returns is killed with it (session 25 lost a determinism stage so).
+bg=()
+for s in ${BG_STAGES:-}; do run_stage "$s" > >(sed -u "s/^/[bg $s] /") & bg+=($!); done
+for s in ${STAGES:-info env envstep parts trainbench}; do run_stage "$s"; done
+[ ${#bg[@]} -eq 0 ] || wait "${bg[@]}"
 echo "done at $(el)s" | tee -a "$LOG"

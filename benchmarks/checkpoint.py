@@ -50,7 +50,7 @@ def random_like_shape(shape):
             return jax.random.bernoulli(key, 0.5, leaf.shape)
         return jax.random.randint(key, leaf.shape, 0, 100).astype(leaf.dtype)
 
-    return jax.tree.unflatten(treedef, [one(k, leaf) for k, leaf in zip(keys, leaves)])
+    return jax.tree.unflatten(treedef, [one(k, leaf) for k, leaf in zip(keys, leaves, strict=True)])
 
 
 def state_bytes(shape) -> int:
@@ -93,7 +93,7 @@ def main(argv=None) -> list[dict]:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--algos", nargs="+", default=["ta_mappo", "masac", "ta_masac"])
     ap.add_argument("--scenario", default="simple_arc")
-    ap.add_argument("--gpu-preset", action="store_true", help="the GPU preset's sizes (default: this device's)")
+    ap.add_argument("--gpu-preset", action="store_true", help="the GPU preset's sizes")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--dir", default=None, help="where to write (default: the system temporary folder)")
     ap.add_argument("--chunk-s", type=float, default=0.0, help="compute seconds per chunk, for 'per chunk'")
@@ -104,12 +104,15 @@ def main(argv=None) -> list[dict]:
     device = jax.devices()[0].device_kind
     print(f"\ncheckpoints on {device} ({jax.device_count()} device(s)), {args.repeats} repeats, folder "
           f"{args.dir or tempfile.gettempdir()}")  # fmt: skip
-    print("| algo | preset | seeds | state GB | save s (median) | restore s (median) | save GB/s | per chunk |")
+    print(
+        "| algo | preset | seeds | state GB | save s (median) | restore s (median) | save GB/s | per chunk |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         per_chunk = f"{r['save_median_s'] / args.chunk_s:.2f}x" if args.chunk_s > 0 else "-"
-        print(f"| {r['algo']} | {'GPU' if r['gpu_preset'] else 'device'} | {r['seeds']} | {r['bytes'] / 1e9:.3f} | "
-              f"{r['save_median_s']:.2f} | {r['restore_median_s']:.2f} | {r['save_gb_per_s']:.2f} | {per_chunk} |")  # fmt: skip
+        preset = "GPU" if r["gpu_preset"] else "device"
+        print(f"| {r['algo']} | {preset} | {r['seeds']} | {r['bytes'] / 1e9:.3f} | {r['save_median_s']:.2f} "
+              f"| {r['restore_median_s']:.2f} | {r['save_gb_per_s']:.2f} | {per_chunk} |")  # fmt: skip
     if args.json:
         write_json_atomic(args.json, dict(device=device, rows=rows))
     return rows

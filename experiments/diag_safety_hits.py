@@ -61,7 +61,7 @@ def measure(scenario: str, safety: dict, envs: int, steps: int, seed: int) -> di
     wall = time.perf_counter() - t0
     m = rows.mean(axis=(0, 1, 3)) * 100
     names = ("collision", "arm_arm", "suppressed", "waiting", "collision_held", "arm_arm_held", "would")
-    out = dict(zip(names, m.tolist()))
+    out = dict(zip(names, m.tolist(), strict=True))
     out["held_share_of_arm_arm"] = float(m[5] / m[1] * 100) if m[1] > 0 else float("nan")
     out["wall_s"] = wall
     return out
@@ -79,13 +79,15 @@ def main(argv=None):
     rows = [(c, measure(args.scenario, CONFIGS[c], args.envs, args.steps, args.seed)) for c in args.configs]
     print(f"\n{args.scenario}, random policy, learned coordinator, {args.envs} envs x {args.steps} steps, "
           f"seed {args.seed}, {jax.devices()[0].device_kind}; % of arm-steps")  # fmt: skip
-    print("| safety | collision | arm-arm | suppressed | waiting | would-be (monitor) | collision of a held arm "
-          "| arm-arm of a held arm | held share of arm-arm | wall s |")  # fmt: skip
+    print("| safety | collision | arm-arm | suppressed | waiting | would-be (monitor) "
+          "| collision of a held arm | arm-arm of a held arm | held share of arm-arm | wall s |")  # fmt: skip
     print("|---|---|---|---|---|---|---|---|---|---|")
     for c, r in rows:
-        print(f"| {c} | {r['collision']:.2f} | {r['arm_arm']:.2f} | {r['suppressed']:.2f} | {r['waiting']:.2f} | "
-              f"{r['would']:.2f} | {r['collision_held']:.2f} | {r['arm_arm_held']:.2f} | "
-              f"{r['held_share_of_arm_arm']:.0f}% | {r['wall_s']:.0f} |")  # fmt: skip
+        print(
+            f"| {c} | {r['collision']:.2f} | {r['arm_arm']:.2f} | {r['suppressed']:.2f} "
+            f"| {r['waiting']:.2f} | {r['would']:.2f} | {r['collision_held']:.2f} "
+            f"| {r['arm_arm_held']:.2f} | {r['held_share_of_arm_arm']:.0f}% | {r['wall_s']:.0f} |"
+        )
     return rows
 
 

@@ -690,7 +690,7 @@ def test_presets_parse_and_round_trip(algo):
     assert tc.from_dict(json.loads(json.dumps(tc.to_dict(cfg)))) == cfg
     gpu = tc.preset(algo, gpu=True)
     assert gpu.learner.network == "M" and gpu.num_envs * gpu.rollout_steps <= gpu.learner.buffer_capacity
-    assert gpu.checkpoint_every == 10 and tc.preset(algo, gpu=False).checkpoint_every == 1  # replay-sized saves
+    assert gpu.checkpoint_every == 10 and tc.preset(algo, gpu=False).checkpoint_every == 1  # replay-sized
     for size in (gpu, tc.preset(algo, gpu=False)):  # the measured values (config.preset says where)
         lc = size.learner
         assert (lc.gamma, lc.tau, lc.actor_lr, lc.critic_lr) == (0.95, 0.02, 3e-4, 3e-4)

@@ -12,7 +12,9 @@ prevent (the arm lags its previous command, or another arm comes to it).
     python experiments/diag_safety_hits.py [--scenario simple_arc] [--envs 32] [--steps 400]
         [--configs monitor hold retract hold_repredict]
 
-Numbers are means over all arm-steps of all environments (one episode each, auto-reset on), in %.
+Numbers are means over all arm-steps of all environments (one episode each, auto-reset on), in %;
+the last column splits the colliding arm pairs (each pair once per step) by how many of the two
+arms the layer held that step.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from tamarl_jax.envs import make_env
+from tamarl_jax.envs.rewards import surface_gaps
 
 CONFIGS = {
     "monitor": dict(mode="monitor"),
@@ -38,6 +41,8 @@ CONFIGS = {
 def measure(scenario: str, safety: dict, envs: int, steps: int, seed: int) -> dict:
     env = make_env(scenario, coordinator="learned", safety=safety)
     keys = jax.random.split(jax.random.key(seed), envs)
+    radius = jnp.asarray([a.link_radius for a in env.cfg.scene.arm_types], jnp.float32)
+    upper = jnp.triu(jnp.ones((env.num_agents, env.num_agents), bool), 1)
 
     def one(key):
         k0, k1 = jax.random.split(key)
@@ -51,18 +56,24 @@ def measure(scenario: str, safety: dict, envs: int, steps: int, seed: int) -> di
             arm_arm = inf["collision_kind"][:, 0]
             row = jnp.stack([hit, arm_arm, inf["suppressed"], inf["waiting"], hit & held, arm_arm & held,
                              inf["would_intervene"]]).astype(jnp.float32)  # fmt: skip
-            return s, row
+            # colliding arm pairs (each once) by how many of the two the layer held this step
+            pair = (surface_gaps(inf["topology"].clearance, radius) < env.cfg.collision_margin) & upper
+            n_held = held[:, None].astype(jnp.int32) + held[None, :].astype(jnp.int32)
+            pairs = jnp.stack([jnp.sum(pair & (n_held == k)) for k in range(3)]).astype(jnp.float32)
+            return s, (row, pairs)
 
-        _, rows = jax.lax.scan(body, state, jax.random.split(k1, steps))
-        return rows  # [steps, 7, N]
+        _, out = jax.lax.scan(body, state, jax.random.split(k1, steps))
+        return out  # [steps, 7, N], [steps, 3]
 
     t0 = time.perf_counter()
-    rows = np.asarray(jax.jit(jax.vmap(one))(keys))  # [envs, steps, 7, N]
+    rows, pairs = jax.jit(jax.vmap(one))(keys)  # [envs, steps, 7, N], [envs, steps, 3]
+    rows, pairs = np.asarray(rows), np.asarray(pairs).sum(axis=(0, 1))
     wall = time.perf_counter() - t0
     m = rows.mean(axis=(0, 1, 3)) * 100
     names = ("collision", "arm_arm", "suppressed", "waiting", "collision_held", "arm_arm_held", "would")
     out = dict(zip(names, m.tolist(), strict=True))
     out["held_share_of_arm_arm"] = float(m[5] / m[1] * 100) if m[1] > 0 else float("nan")
+    out["pairs_by_held"] = (pairs / max(pairs.sum(), 1) * 100).tolist()  # % of colliding pairs: 0, 1, 2 held
     out["wall_s"] = wall
     return out
 
@@ -80,13 +91,15 @@ def main(argv=None):
     print(f"\n{args.scenario}, random policy, learned coordinator, {args.envs} envs x {args.steps} steps, "
           f"seed {args.seed}, {jax.devices()[0].device_kind}; % of arm-steps")  # fmt: skip
     print("| safety | collision | arm-arm | suppressed | waiting | would-be (monitor) "
-          "| collision of a held arm | arm-arm of a held arm | held share of arm-arm | wall s |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "| collision of a held arm | arm-arm of a held arm | held share of arm-arm "
+          "| colliding pairs with 0 / 1 / 2 arms held | wall s |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for c, r in rows:
         print(
             f"| {c} | {r['collision']:.2f} | {r['arm_arm']:.2f} | {r['suppressed']:.2f} "
             f"| {r['waiting']:.2f} | {r['would']:.2f} | {r['collision_held']:.2f} "
-            f"| {r['arm_arm_held']:.2f} | {r['held_share_of_arm_arm']:.0f}% | {r['wall_s']:.0f} |"
+            f"| {r['arm_arm_held']:.2f} | {r['held_share_of_arm_arm']:.0f}% "
+            f"| {' / '.join(f'{x:.0f}%' for x in r['pairs_by_held'])} | {r['wall_s']:.0f} |"
         )
     return rows
 

@@ -59,7 +59,7 @@ def measure(scenario: str, safety: dict, envs: int, steps: int, seed: int) -> di
             # colliding arm pairs (each once) by how many of the two the layer held this step
             pair = (surface_gaps(inf["topology"].clearance, radius) < env.cfg.collision_margin) & upper
             n_held = held[:, None].astype(jnp.int32) + held[None, :].astype(jnp.int32)
-            pairs = jnp.stack([jnp.sum(pair & (n_held == k)) for k in range(3)]).astype(jnp.float32)
+            pairs = jnp.stack([jnp.sum(pair & (n_held == h)) for h in range(3)]).astype(jnp.float32)
             return s, (row, pairs)
 
         _, out = jax.lax.scan(body, state, jax.random.split(k1, steps))

@@ -35,6 +35,8 @@ CONFIGS = {
     "retract": dict(mode="active", replacement="retract"),
     "hold_repredict": dict(mode="active", repredict=True),
     "retract_repredict": dict(mode="active", replacement="retract", repredict=True),
+    "stop": dict(mode="active", replacement="stop"),
+    "stop_repredict": dict(mode="active", replacement="stop", repredict=True),
 }
 
 

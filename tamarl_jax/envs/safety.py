@@ -22,8 +22,15 @@ in the prediction than in ``current`` (so an arm already in a bad state may move
 is never blocked). A pair violation goes to the lower-priority of the pair's moving arms (ties: the
 higher index; if only one moved, to that one); self-clearance and writhe to the arm itself; braid
 growth to every pair whose tip order along the projection axis swaps, again the lower-priority mover
-of each. Suppressed arms get the replacement: ``hold`` (``prev_commands``) or ``retract``
-(``prev_commands * (1 - retract_fraction)``, toward straight, the arms' rest shape).
+of each. Suppressed arms get the replacement: ``hold`` (``prev_commands``), ``retract``
+(``prev_commands * (1 - retract_fraction)``, toward straight, the arms' rest shape) or ``stop`` (the
+commands of the arm's current shape, :func:`~tamarl_jax.envs.scene.current_commands`; waiting arms
+stop too; like a retract, a stop may move the command by more than one step's rate). Why ``stop``:
+an arm lags its commands, so a held arm keeps moving toward its previous command; under a random
+policy on ``simple_arc``, 29-40% of the arm pairs that collided with ``hold`` had both arms held that
+step, and ``stop`` with ``repredict`` collided arm-arm in 0.3-0.5% of arm-steps against 1.1-1.2%
+(``hold`` with ``repredict``), 2.8-3.7% (``hold``) and 3.0-3.1% (``monitor``); experiments/README.md,
+``diag_safety_hits.py``. ``hold`` stays the default: the recorded TA results ran with it.
 
 *Re-prediction.* Blaming only the lower-priority mover of a pair can leave the violation in place (the
 other arm still moves, or the held command is itself unsafe because the arm lags its previous
@@ -56,7 +63,7 @@ import jax.numpy as jnp
 from mujoco import mjx
 
 from tamarl_jax.envs.kinematics import chain_centerlines
-from tamarl_jax.envs.scene import SceneIndex, centerline_mask, commanded_qpos, tip_positions
+from tamarl_jax.envs.scene import SceneIndex, centerline_mask, commanded_qpos, current_commands, tip_positions
 from tamarl_jax.topology import (
     BraidWord,
     TopologyFeatures,
@@ -67,7 +74,7 @@ from tamarl_jax.topology import (
 )
 
 MODES = ("off", "monitor", "active")
-REPLACEMENTS = ("hold", "retract")
+REPLACEMENTS = ("hold", "retract", "stop")
 REASONS = ("clearance", "linking", "writhe", "braid")  # columns of SafetyOutput.reasons
 
 
@@ -80,7 +87,7 @@ class SafetyConfig:
     max_abs_linking: float = 0.5  # |Lk| of an arm pair
     max_abs_writhe: float = 0.5  # |writhe| of an arm
     max_braid_length: int = 8  # reduced braid word length
-    replacement: str = "hold"  # "hold" (keep previous commands) | "retract" (prev * (1 - retract_fraction))
+    replacement: str = "hold"  # "hold" (previous commands) | "retract" | "stop" (current shape): module doc
     retract_fraction: float = 0.5
     zone_radius: float = 0.45  # m: a tip within this distance of the casing axis is in the shared zone
     max_concurrent: int | None = None  # C at zero risk; None: every arm (module doc)
@@ -263,8 +270,10 @@ def safety_filter(
     suppressed = jnp.any(reasons, axis=-1)
     if cfg.replacement == "hold":
         replacement = prev_commands
-    else:
+    elif cfg.replacement == "retract":
         replacement = prev_commands * (1.0 - cfg.retract_fraction)
+    else:  # "stop": the shape the arm has now, not the one it was heading to
+        replacement = current_commands(data.qpos, index).astype(commands.dtype)
     safe = jnp.where(suppressed[:, None], replacement, commands)
 
     if cfg.repredict:
@@ -283,7 +292,7 @@ def safety_filter(
     contending = moved & in_zone & ~suppressed
     ahead = jnp.sum(contending[None, :] & below, axis=1)  # contenders ranked above each arm
     waiting = contending & (ahead >= cap)
-    safe = jnp.where(waiting[:, None], prev_commands, safe)
+    safe = jnp.where(waiting[:, None], replacement if cfg.replacement == "stop" else prev_commands, safe)
 
     return SafetyOutput(
         commands=safe if cfg.mode == "active" else commands,

@@ -507,6 +507,19 @@ def section_commands_to_ctrl(commands: jnp.ndarray, index: SceneIndex) -> jnp.nd
     return cmd[..., index.actuator_arm, index.actuator_command] * index.actuator_scale
 
 
+def current_commands(qpos: jnp.ndarray, index: SceneIndex) -> jnp.ndarray:
+    """The section commands [N, C] whose unloaded shape is closest to ``qpos`` (least squares per
+    section: each joint is command x its scale, so command = sum(scale q) / sum(scale^2), the sum of
+    the section's joint angles for equal shares), clipped to the limits. The inverse of
+    :func:`commanded_qpos` on shapes it can make: what "stop where you are" commands."""
+    q = jnp.asarray(qpos)[..., index.actuator_qpos_adr]
+    s = jnp.asarray(index.actuator_scale, q.dtype)
+    shape = index.command_limit.shape
+    num = jnp.zeros(shape, q.dtype).at[index.actuator_arm, index.actuator_command].add(s * q)
+    den = jnp.zeros(shape, q.dtype).at[index.actuator_arm, index.actuator_command].add(s * s)
+    return clip_commands(jnp.where(den > 0, num / jnp.where(den > 0, den, 1.0), 0.0), index)
+
+
 def commanded_qpos(commands: jnp.ndarray, index: SceneIndex, qpos0: jnp.ndarray) -> jnp.ndarray:
     """qpos [..., nq] that section commands [..., N, C] settle to without load (forward-kinematics input).
 
@@ -545,6 +558,7 @@ __all__ = [
     "centerlines",
     "clip_commands",
     "commanded_qpos",
+    "current_commands",
     "contact_exclusions",
     "contact_geoms",
     "make_scene_config",

@@ -132,6 +132,30 @@ def test_retract_moves_suppressed_commands_toward_straight(world, collision):
     np.testing.assert_allclose(out.commands[1], 0.5 * np.asarray(prev[1]))
 
 
+def test_current_commands_invert_the_commanded_shape(world):
+    w = world
+    rng = np.random.default_rng(0)
+    lim = np.asarray(w.idx.command_limit)
+    cmd = jnp.asarray(rng.uniform(-1, 1, lim.shape) * lim, jnp.float32)  # padding: limit 0 -> 0
+    q = scene.commanded_qpos(cmd, w.idx, jnp.zeros(w.mx.nq, jnp.float32))
+    np.testing.assert_allclose(scene.current_commands(q, w.idx), cmd, atol=1e-6)
+    far = scene.commanded_qpos(cmd * 3.0, w.idx, jnp.zeros(w.mx.nq, jnp.float32))  # beyond the limits
+    np.testing.assert_allclose(scene.current_commands(far, w.idx), np.clip(3 * cmd, -lim, lim), atol=1e-5)
+
+
+def test_stop_replaces_with_the_current_shape_not_the_previous_command(world, collision):
+    """Arm 1 lags its previous command (bent 0.4 of the way to 1.0): hold would keep it heading for
+    1.0, stop commands the 0.4 it has."""
+    w, (cmd, _, _) = world, collision
+    state, prev = _cmd(w, a1=[0.4, 0.4]), _cmd(w, a1=[1.0, 1.0])
+    out, _ = _run(w, dataclasses.replace(ACTIVE, replacement="stop"), state, prev, cmd, PRIORITY)
+    np.testing.assert_array_equal(out.suppressed, [False, True, False, False])
+    np.testing.assert_allclose(out.commands[1], np.asarray(state[1]), atol=1e-6)
+    np.testing.assert_array_equal(out.commands[0], cmd[0])  # the unsuppressed arm is untouched
+    hold, _ = _run(w, ACTIVE, state, prev, cmd, PRIORITY)
+    np.testing.assert_array_equal(hold.commands[1], prev[1])
+
+
 def test_monitor_flags_without_changing_and_off_does_nothing(world, collision):
     w, (cmd, zero, _) = world, collision
     mon, _ = _run(w, dataclasses.replace(ACTIVE, mode="monitor"), zero, zero, cmd, PRIORITY)

@@ -29,8 +29,10 @@ stop too; like a retract, a stop may move the command by more than one step's ra
 an arm lags its commands, so a held arm keeps moving toward its previous command; under a random
 policy on ``simple_arc``, 29-40% of the arm pairs that collided with ``hold`` had both arms held that
 step, and ``stop`` with ``repredict`` collided arm-arm in 0.3-0.5% of arm-steps against 1.1-1.2%
-(``hold`` with ``repredict``), 2.8-3.7% (``hold``) and 3.0-3.1% (``monitor``); experiments/README.md,
-``diag_safety_hits.py``. ``hold`` stays the default: the recorded TA results ran with it.
+(``hold`` with ``repredict``), 2.8-3.7% (``hold``) and 3.0-3.1% (``monitor``); on ``complex`` (one
+seed) ``hold`` alone already cut them from 7.5% to 2.6%, and ``stop`` with ``repredict`` (1.4%) was no
+better than ``hold`` with it (1.2%); experiments/README.md, ``diag_safety_hits.py``. ``hold`` stays
+the default: the recorded TA results ran with it.
 
 *Re-prediction.* Blaming only the lower-priority mover of a pair can leave the violation in place (the
 other arm still moves, or the held command is itself unsafe because the arm lags its previous

@@ -512,7 +512,7 @@ def current_commands(qpos: jnp.ndarray, index: SceneIndex) -> jnp.ndarray:
     section: each joint is command x its scale, so command = sum(scale q) / sum(scale^2), the sum of
     the section's joint angles for equal shares), clipped to the limits. The inverse of
     :func:`commanded_qpos` on shapes it can make: what "stop where you are" commands."""
-    q = jnp.asarray(qpos)[..., index.actuator_qpos_adr]
+    q = jnp.asarray(qpos)[index.actuator_qpos_adr]  # one environment: qpos [nq]
     s = jnp.asarray(index.actuator_scale, q.dtype)
     shape = index.command_limit.shape
     num = jnp.zeros(shape, q.dtype).at[index.actuator_arm, index.actuator_command].add(s * q)

@@ -2,7 +2,7 @@
 # The GPU measurements of benchmarks/RESULTS.md in one batched command, each stage under its own time
 # limit, writing what it measured to $OUT (default ./gpu_out) as soon as it is done:
 #
-#     STAGES="info topo ncu kernels env envstep parts physweep phases solverloop sweep trainbench determinism runs" bash benchmarks/offline/gpu_suite.sh
+#     STAGES="info topo ncu kernels env envstep parts physweep phases solverloop sweep trainbench determinism runs evals" bash benchmarks/offline/gpu_suite.sh
 #
 # BG_STAGES="determinism" runs those stages at the same time as STAGES (sharing the GPU: no timings
 # from either then), for measurements whose numbers do not depend on speed.
@@ -97,6 +97,19 @@ runs) # ALGOS entries are ALGO or LABEL=ALGO; a label's own arguments come from 
       done
       [ ${#pids[@]} -eq 0 ] || wait "${pids[@]}"  # these runs only, not BG_STAGES
       (cd "$root" && tar czf "$OUT/runs_${RUNS_TAG:-runs}.tar.gz" --ignore-failed-read --exclude=checkpoints "${labs[@]}") ;;
+evals) # More evaluations of finished runs under RUN_ROOT (kept while the machine stays warm): for each
+       # label of EVAL_LABELS (default: every label there) and each ";"-separated argument set of
+       # EVAL_SETS, `python -m tamarl_jax.train.eval RUN --episodes 64 ARGS`, the labels at once; the
+       # eval-*.json files come back as $OUT/evals_${RUNS_TAG:-runs}.tar.gz.
+       root=${RUN_ROOT:-/tmp/runs}; epids=()
+       for lab in ${EVAL_LABELS:-$(ls "$root")}; do
+         d=$(ls -d "$root/$lab"/*-* 2>/dev/null | tail -1); [ -n "$d" ] || continue
+         IFS=';' read -ra sets <<< "${EVAL_SETS:---stochastic;--safety monitor}"
+         ( for a in "${sets[@]}"; do stage "eval_${lab}_${a// /}" "${T_EVAL:-200}" python3 -m tamarl_jax.train.eval "$d" --episodes 64 $a; done ) \
+           > >(sed -u "s/^/[$lab] /") & epids+=($!)
+       done
+       [ ${#epids[@]} -eq 0 ] || wait "${epids[@]}"
+       (cd "$root" && find . -name "eval-*.json" | tar czf "$OUT/evals_${RUNS_TAG:-runs}.tar.gz" -T -) ;;
 *) echo "unknown stage $s" | tee -a "$LOG" ;;
 esac; }
 # BG_STAGES run in the background beside STAGES and are waited for before the script ends: a process

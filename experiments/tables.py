@@ -49,11 +49,14 @@ COLUMNS = (("ent_pct", "Ent.(%)"), ("safint_pct", "Saf.Int.(%)"), ("succ_pct", "
            ("max_lk_mean", "max pair |Lk| (mean)"), ("braid_mean", "braid length (mean)"))  # fmt: skip
 DECIMALS = {"max_lk_mean": 3, "braid_mean": 2}  # graded entanglement needs more than one decimal
 TA_ALGOS = ("ta_mappo", "ta_masac", "ta_maddpg")
+# Monitor mode counting would-be interventions by the baselines' rule (TA-MASAC's preset options are for
+# its active layer: their second prediction round would count more).
+MONITOR_AS_BASELINES = ["--safety", "monitor", "--safety-options", "replacement=hold", "repredict=False"]
 ABLATION = {  # row -> extra CLI arguments of the TA learner's run
     "full": [],
     "without topology awareness": ["--learner.no-topology", "--learner.no-dual-pool"],
     "without dual experience pool": ["--learner.no-dual-pool"],
-    "without safety replacement": ["--safety", "monitor"],
+    "without safety replacement": MONITOR_AS_BASELINES,
     "without hierarchical control": ["--learner.no-hierarchy"],
 }
 

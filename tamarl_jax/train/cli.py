@@ -14,6 +14,7 @@ through tyro. An unknown algorithm or scenario fails before anything is built, l
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -57,6 +58,10 @@ def parse_with_extension(argv: list[str]) -> tuple[tc.TrainConfig | None, str | 
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
     rest = _env_pairs(rest)
+    # The preset's --env / --safety-options entries go underneath the command line's, key by key (a
+    # dict default with entries would make tyro parse fixed --safety-options.KEY fields instead).
+    base = dict(env=default.env, safety_options=default.safety_options)
+    default = dataclasses.replace(default, env={}, safety_options={})
     # AvoidSubcommands: ``learner`` is a union of config types (one per algorithm family); with the
     # preset's value as the default, tyro parses ``--learner.<field>`` of that type, no subcommand.
     cfg = tyro.cli(
@@ -66,6 +71,7 @@ def parse_with_extension(argv: list[str]) -> tuple[tc.TrainConfig | None, str | 
         prog="python -m tamarl_jax.train",
         config=(tyro.conf.AvoidSubcommands,),
     )
+    cfg = dataclasses.replace(cfg, **{k: v | getattr(cfg, k) for k, v in base.items()})
     try:
         return tc.validate(cfg), None, None
     except ValueError as e:

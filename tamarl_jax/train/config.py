@@ -175,9 +175,20 @@ def preset(algo: str, scenario: str = "simple", gpu: bool | None = None) -> Trai
             # the four values alone (session 24).
             sizes |= dict(gamma=0.95, tau=0.02, actor_lr=3e-4, critic_lr=3e-4, exploration_noise=0.5)
         learner = cls(**switches, **sizes)
+    # TA-MASAC's active layer commands a suppressed or waiting arm's current shape and checks the
+    # replaced commands once more (replacement="stop", repredict=True). With the layer's defaults (hold
+    # the previous command, one prediction round) TA-MASAC completed 1.04 training tasks per episode on
+    # `simple_arc` over its first 1.97M steps per seed and entangled in 0.335% of steps, no better than
+    # MASAC's 0.387%; with these two options 2.58 tasks and 0.099% (every seed below every MASAC seed;
+    # 3 seeds each, GPU preset; benchmarks/RESULTS.md, "Session 26"). Under a random policy the two
+    # options cut arm-arm collisions 6-10x where hold alone cut none (experiments/README.md, "Does the
+    # active safety layer stop collisions?"). TA-MAPPO and TA-MADDPG keep the defaults: they learn with
+    # them, and their recorded results were measured with them.
+    safety_options = {"replacement": "stop", "repredict": "True"} if algo == "ta_masac" else {}
     return TrainConfig(
-        algo=algo, scenario=scenario, safety="active" if ta else "monitor", learner=learner, **size
-    )
+        algo=algo, scenario=scenario, safety="active" if ta else "monitor", learner=learner,
+        safety_options=safety_options, **size,
+    )  # fmt: skip
 
 
 def validate(cfg: TrainConfig) -> TrainConfig:

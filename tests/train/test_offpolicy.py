@@ -686,6 +686,9 @@ def test_presets_parse_and_round_trip(algo):
     ta = algo.startswith("ta_")
     assert (cfg.learner.topology, cfg.learner.dual_pool, cfg.learner.hierarchy) == (ta, ta, ta)
     assert cfg.safety == ("active" if ta else "monitor")
+    layer = {"replacement": "stop", "repredict": True} if algo == "ta_masac" else {}  # config.preset says why
+    assert tc.env_overrides(cfg)["safety"] == {"mode": cfg.safety, **layer}
+    assert tc.preset(algo, gpu=True).safety_options == tc.preset(algo, gpu=False).safety_options
     assert tc.env_overrides(cfg)["coordinator"] == ("learned" if ta else "greedy")
     assert tc.from_dict(json.loads(json.dumps(tc.to_dict(cfg)))) == cfg
     gpu = tc.preset(algo, gpu=True)

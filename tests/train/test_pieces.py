@@ -162,6 +162,10 @@ def test_cli_errors_and_presets(tmp_path):
     ta, _ = parse(["--algo", "ta_mappo", "--safety-options", "max_concurrent=4", "min_concurrent=4"])
     want = {"mode": "active", "max_concurrent": 4, "min_concurrent": 4}
     assert tc.env_overrides(ta)["safety"] == want and tc.from_dict(tc.to_dict(ta)) == ta
+    # a preset's options stay under the command line's, key by key (TA-MASAC's: replacement, repredict)
+    tms, _ = parse(["--algo", "ta_masac", "--safety-options", "min_clearance=0.02", "repredict=False"])
+    want = {"mode": "active", "replacement": "stop", "repredict": False, "min_clearance": 0.02}
+    assert tc.env_overrides(tms)["safety"] == want and tc.from_dict(tc.to_dict(tms)) == tms
     unknown = "unknown safety option\\(s\\) \\['max_movers'\\]; valid: \\['min_clearance'"
     with pytest.raises(SystemExit, match=unknown):
         parse(["--algo", "ta_mappo", "--safety-options", "max_movers=4"])
@@ -199,15 +203,18 @@ def test_ablation_rows_switch_off_one_component_each():
         for name, (algo, flags) in rows_of("ablation", [], ta).items():
             cfg, _ = parse(["--algo", algo, *flags])
             lc = cfg.learner
-            got[name] = (cfg.algo, cfg.safety, lc.topology, lc.dual_pool, lc.hierarchy)
+            layer = tc.env_overrides(cfg)["safety"]
+            rule = (layer.get("replacement", "hold"), layer.get("repredict", False))
+            got[name] = (cfg.algo, cfg.safety, lc.topology, lc.dual_pool, lc.hierarchy, rule)
         t, b = ta.upper().replace("_", "-"), ta.removeprefix("ta_")
+        own = ("stop", True) if ta == "ta_masac" else ("hold", False)  # the TA-MASAC preset's layer
         assert got == {
-            f"{t} full": (ta, "active", True, True, True),
-            f"{t} without topology awareness": (ta, "active", False, False, True),
-            f"{t} without dual experience pool": (ta, "active", True, False, True),
-            f"{t} without safety replacement": (ta, "monitor", True, True, True),
-            f"{t} without hierarchical control": (ta, "active", True, True, False),
-            f"base {b.upper()}": (b, "monitor", False, False, False),
+            f"{t} full": (ta, "active", True, True, True, own),
+            f"{t} without topology awareness": (ta, "active", False, False, True, own),
+            f"{t} without dual experience pool": (ta, "active", True, False, True, own),
+            f"{t} without safety replacement": (ta, "monitor", True, True, True, ("hold", False)),
+            f"{t} without hierarchical control": (ta, "active", True, True, False, own),
+            f"base {b.upper()}": (b, "monitor", False, False, False, ("hold", False)),
         }, ta
 
 

@@ -32,7 +32,8 @@ step, and ``stop`` with ``repredict`` collided arm-arm in 0.3-0.5% of arm-steps 
 (``hold`` with ``repredict``), 2.8-3.7% (``hold``) and 3.0-3.1% (``monitor``); on ``complex`` (one
 seed) ``hold`` alone already cut them from 7.5% to 2.6%, and ``stop`` with ``repredict`` (1.4%) was no
 better than ``hold`` with it (1.2%); experiments/README.md, ``diag_safety_hits.py``. ``hold`` stays
-the default: the recorded TA results ran with it.
+the default: the recorded TA-MAPPO and TA-MADDPG results ran with it; TA-MASAC's preset uses ``stop``
+with ``repredict`` (train/config.py says why).
 
 *Re-prediction.* Blaming only the lower-priority mover of a pair can leave the violation in place (the
 other arm still moves, or the held command is itself unsafe because the arm lags its previous

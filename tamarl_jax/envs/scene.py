@@ -513,11 +513,16 @@ def current_commands(qpos: jnp.ndarray, index: SceneIndex) -> jnp.ndarray:
     the section's joint angles for equal shares), clipped to the limits. The inverse of
     :func:`commanded_qpos` on shapes it can make: what "stop where you are" commands."""
     q = jnp.asarray(qpos)[index.actuator_qpos_adr]  # one environment: qpos [nq]
-    s = jnp.asarray(index.actuator_scale, q.dtype)
+    # The least-squares weights are the scene's constants (numpy, at trace time): one small matmul per
+    # step, no scatter-add (whose atomics are slow and run-to-run nondeterministic on a GPU).
     shape = index.command_limit.shape
-    num = jnp.zeros(shape, q.dtype).at[index.actuator_arm, index.actuator_command].add(s * q)
-    den = jnp.zeros(shape, q.dtype).at[index.actuator_arm, index.actuator_command].add(s * s)
-    return clip_commands(jnp.where(den > 0, num / jnp.where(den > 0, den, 1.0), 0.0), index)
+    flat = np.ravel_multi_index((index.actuator_arm, index.actuator_command), shape)
+    scale = np.asarray(index.actuator_scale, np.float64)
+    den = np.bincount(flat, scale * scale, minlength=int(np.prod(shape)))
+    weights = np.zeros((len(flat), den.size))
+    weights[np.arange(len(flat)), flat] = scale / den[flat]  # padded commands get no actuator: 0
+    cmd = (q @ jnp.asarray(weights, q.dtype)).reshape(shape)
+    return clip_commands(cmd, index)
 
 
 def commanded_qpos(commands: jnp.ndarray, index: SceneIndex, qpos0: jnp.ndarray) -> jnp.ndarray:

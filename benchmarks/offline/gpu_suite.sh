@@ -112,10 +112,22 @@ evals) # More evaluations of finished runs under RUN_ROOT (kept while the machin
        (cd "$root" && find . -name "eval-*.json" | tar czf "$OUT/evals_${RUNS_TAG:-runs}.tar.gz" -T -) ;;
 *) echo "unknown stage $s" | tee -a "$LOG" ;;
 esac; }
+# SNAP_S=N: every N seconds, a snapshot of RUN_ROOT without checkpoints to $OUT/runs_partial.tgz
+# (written to a temporary name, then moved), so that a device call killed at its time limit still
+# returns the metrics of the chunks its runs finished (the runs stage's own tarball is written only
+# after its runs end; session 26 lost an evaluation stage's and a run's results so).
+if [ -n "${SNAP_S:-}" ]; then
+  ( root=${RUN_ROOT:-/tmp/runs}
+    while sleep "$SNAP_S"; do
+      [ -d "$root" ] && tar czf "$OUT/.runs_partial.tgz" -C "$root" --exclude=checkpoints . 2>/dev/null \
+        && mv "$OUT/.runs_partial.tgz" "$OUT/runs_partial.tgz"
+    done ) & SNAP=$!
+fi
 # BG_STAGES run in the background beside STAGES and are waited for before the script ends: a process
 # left running when the device call returns is killed with it (session 25 lost a determinism stage so).
 bg=()
 for s in ${BG_STAGES:-}; do run_stage "$s" > >(sed -u "s/^/[bg $s] /") & bg+=($!); done
 for s in ${STAGES:-info env envstep parts trainbench}; do run_stage "$s"; done
 [ ${#bg[@]} -eq 0 ] || wait "${bg[@]}"
+[ -z "${SNAP:-}" ] || { kill "$SNAP" 2>/dev/null; rm -f "$OUT/.runs_partial.tgz"; }
 echo "done at $(el)s" | tee -a "$LOG"

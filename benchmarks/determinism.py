@@ -17,7 +17,9 @@ only run-time sources (atomics) remain.
 Columns: ``equal`` (every value of every record bit-equal to repeat 0's), ``first diff`` (the first
 record's step where some value differs, and the key), ``max rel diff`` (the largest relative
 difference of any value), ``steps/s`` (median over chunks after the first, each repeat; the runs
-share nothing, so this is the flag set's cost).
+share nothing, so this is the flag set's cost), ``first chunk s`` (the first chunk's wall time, each
+repeat: compilation and autotuning dominate it, so flags such as ``xla_gpu_autotune_level=0`` show
+their compile-time saving there).
 """
 
 from __future__ import annotations
@@ -126,15 +128,20 @@ def main(argv=None) -> list[dict]:
                 print(f"flags {flags or '(none)'!r} repeat {rep}: {runs[-1][2]:.0f} s", flush=True)
             for rep in range(1, args.repeats):
                 c = compare(runs[0][0], runs[rep][0])
+                first = [r[0][0].get("time/chunk_s", math.nan) if r[0] else math.nan for r in runs]
                 rows.append(dict(flags=flags, repeat=rep, **c, steps_per_s=[r[1] for r in runs],
-                                 wall_s=[r[2] for r in runs]))  # fmt: skip
+                                 wall_s=[r[2] for r in runs], first_chunk_s=first))  # fmt: skip
     print(f"\n{args.algo} on {args.scenario}, {args.seeds} seeds, {args.updates} updates, {device}")
-    print("| XLA flags | repeat vs 0 | equal | first diff (step key) | max rel diff | steps/s per repeat |")
-    print("|---|---|---|---|---|---|")
+    print(
+        "| XLA flags | repeat vs 0 | equal | first diff (step key) | max rel diff | steps/s per repeat "
+        "| first chunk s per repeat |"
+    )
+    print("|---|---|---|---|---|---|---|")
     for r in rows:
         sps = ", ".join(f"{s:,.0f}" for s in r["steps_per_s"])
+        first = ", ".join(f"{s:.0f}" for s in r["first_chunk_s"])
         print(f"| {r['flags'] or '(none)'} | {r['repeat']} | {r['equal']} | {r['first_diff']} | "
-              f"{r['max_rel_diff']:.3g} | {sps} |")  # fmt: skip
+              f"{r['max_rel_diff']:.3g} | {sps} | {first} |")  # fmt: skip
     if args.json:
         write_json_atomic(args.json, dict(meta=dict(argv=sys.argv, device=device), rows=rows))
     return rows

@@ -67,9 +67,12 @@ sweep) for kv in ${SWEEP_SETS:-jacobian=dense eulerdamp=false iterations=1}; do 
       done ;;
 trainbench) stage trainbench "${T_TB:-200}" python3 $B/train.py --algos ${TB_A:-ta_mappo mappo} --scenarios simple ${TB_ARGS:-} \
        --batches ${TB_B:-1024} --rollout 64 --updates 2 --repeats 2 --json "$OUT/train.json" ;;
-determinism) stage determinism "${T_DET:-400}" python3 $B/determinism.py --algo ${DET_A:-ta_mappo} \
+determinism) # DET_F: ";"-separated flag sets (each a space-separated list, flags without "--"), e.g.
+       # DET_F="none;xla_gpu_autotune_level=0;xla_gpu_autotune_level=0 xla_gpu_deterministic_ops=true"
+       IFS=';' read -ra fsets <<< "${DET_F:-none;xla_gpu_deterministic_ops=true}"
+       stage determinism "${T_DET:-400}" python3 $B/determinism.py --algo ${DET_A:-ta_mappo} \
        --scenario ${DET_S:-simple_arc} --updates ${DET_UPD:-20} --updates-per-chunk 10 --repeats 2 \
-       --flags none xla_gpu_deterministic_ops=true --json "$OUT/determinism.json" ;;
+       --flags "${fsets[@]}" --json "$OUT/determinism.json" ;;
 runs) # ALGOS entries are ALGO or LABEL=ALGO; a label's own arguments come from ARGS_<LABEL>, e.g.
       # ALGOS="masac masac_nocdq=masac" ARGS_masac_nocdq="--learner.no-clipped-double-q".
       # PARALLEL=1 trains them at once (the log's lines carry the label; steps/s of runs that shared

@@ -40,6 +40,7 @@ import tamarl_jax  # noqa: F401  (the XLA CPU flag, before jax)
 # isort: on
 import jax
 
+from tamarl_jax.envs.safety import SafetyConfig
 from tamarl_jax.train.cli import parse
 from tamarl_jax.train.run_dir import atomic_open, write_json_atomic
 from tamarl_jax.train.trainer import train_run
@@ -49,9 +50,11 @@ COLUMNS = (("ent_pct", "Ent.(%)"), ("safint_pct", "Saf.Int.(%)"), ("succ_pct", "
            ("max_lk_mean", "max pair |Lk| (mean)"), ("braid_mean", "braid length (mean)"))  # fmt: skip
 DECIMALS = {"max_lk_mean": 3, "braid_mean": 2}  # graded entanglement needs more than one decimal
 TA_ALGOS = ("ta_mappo", "ta_masac", "ta_maddpg")
-# Monitor mode counting would-be interventions by the baselines' rule (TA-MASAC's preset options are for
-# its active layer: their second prediction round would count more).
-MONITOR_AS_BASELINES = ["--safety", "monitor", "--safety-options", "replacement=hold", "repredict=False"]
+# Monitor mode counting would-be interventions by the baselines' rule, the layer's defaults (TA-MASAC's
+# preset options are for its active layer: their second prediction round would count more).
+_LAYER = SafetyConfig()
+MONITOR_AS_BASELINES = ["--safety", "monitor", "--safety-options", f"replacement={_LAYER.replacement}",
+                        f"repredict={_LAYER.repredict}"]  # fmt: skip
 ABLATION = {  # row -> extra CLI arguments of the TA learner's run
     "full": [],
     "without topology awareness": ["--learner.no-topology", "--learner.no-dual-pool"],

@@ -180,8 +180,9 @@ def preset(algo: str, scenario: str = "simple", gpu: bool | None = None) -> Trai
     # the previous command, one prediction round) TA-MASAC completed 1.04 training tasks per episode on
     # `simple_arc` over its first 1.97M steps per seed and entangled in 0.335% of steps, no better than
     # MASAC's 0.387%; with these two options 2.58 tasks and 0.099% (every seed below every MASAC seed;
-    # 3 seeds each, GPU preset, training episodes: the runs stopped at 80% of their 2.46M steps, with no
-    # final evaluation; benchmarks/RESULTS.md, "Session 26"). Under a random policy the two
+    # 3 seeds each, GPU preset, training episodes at 80% of the budget; benchmarks/RESULTS.md, "Session
+    # 26"). Over the whole 2.46M steps per seed (session 27): 100% evaluation success in every seed
+    # against MASAC's 84.4%, 0.097% entangled training steps against 0.325%. Under a random policy the two
     # options cut arm-arm collisions 6-10x where hold alone cut none (experiments/README.md, "Does the
     # active safety layer stop collisions?"). TA-MAPPO and TA-MADDPG keep the defaults: they learn with
     # them, and their recorded results were measured with them.

@@ -139,8 +139,9 @@ def physics_program(env, batch: int, steps: int):
         want = jnp.clip(env.sample_action(k).commands, -1.0, 1.0) * limit
         cmd = prev + jnp.clip(want - prev, -rate, rate)
         d = d.replace(ctrl=scene.section_commands_to_ctrl(cmd, idx))
-        loop, ops = env.cfg.scene.solver_loop, env.cfg.scene.mass_ops
-        return lax.fori_loop(0, substeps, lambda _, x: physics.step(mx, x, loop, ops), d), cmd
+        sc = env.cfg.scene
+        step = lambda x: physics.step(mx, x, sc.solver_loop, sc.mass_ops, sc.tree_ops)  # noqa: E731
+        return lax.fori_loop(0, substeps, lambda _, x: step(x), d), cmd
 
     def run(carry, key):
         k_next, k_steps = jax.random.split(key)

@@ -1,5 +1,5 @@
-"""One MJX physics step with the scene's constraint solver (``solver_loop``) and mass-matrix routines
-(``mass_ops``), swapped into MJX's pipeline while the step is traced.
+"""One MJX physics step with the scene's constraint solver (``solver_loop``), mass-matrix routines
+(``mass_ops``) and tree-scan sums (``tree_ops``), swapped into MJX's pipeline while the step is traced.
 
 ``solver_loop="exact"`` (default) replaces MJX's iterative solver by the exact contact-space solution of
 the same problem (:mod:`.contact_solver`; frictionless contacts only, which is all the scene has).
@@ -8,7 +8,9 @@ multiply by M with the same arithmetic written out per environment (:mod:`.mass_
 one H100 at batch 16384: ``simple`` 2.99M physics steps/s against 1.94M for MJX's CG-3 with the
 unrolled loop below, ``complex`` 0.83M against 0.68M, and contact forces at the optimum of MuJoCo's problem
 where CG-3 stopped far from it (``benchmarks/contact_solver_probe.py``; ``benchmarks/RESULTS.md``,
-session 22).
+session 22). ``tree_ops="gather"`` (``"auto"``: on a GPU) adds the children's results into their parents
+in MJX's reverse tree scans (``com_pos``, ``crb``, ``rne``) with static gathers instead of scatter-adds
+(:mod:`.tree_sums`).
 
 ``solver_loop="unrolled"``: MJX's CG/Newton solver (``mujoco.mjx._src.solver.solve``) runs its
 ``iterations`` in a ``lax.while_loop`` that stops on a tolerance. Under ``vmap`` that loop runs until
@@ -23,8 +25,9 @@ makes over the same 20 steps (``benchmarks/solver_loop_probe.py``; ``benchmarks/
 
 How: while ``mjx.step`` is traced, names inside MJX's modules are swapped (the solver module's ``jax``
 for a view whose ``lax.while_loop`` is the unrolled loop; the forward module's ``solver`` for a view
-whose ``solve`` is the exact one; ``smooth.factor_m``, ``smooth.solve_m`` and ``support.mul_m``), and
-swapped back afterwards. This touches private MJX modules, so it is checked: if a step with constraint
+whose ``solve`` is the exact one; ``smooth.factor_m``, ``smooth.solve_m`` and ``support.mul_m``; the scan
+module's ``jax`` for a view whose ``ops.segment_sum`` is the gathered one), and swapped back afterwards.
+This touches private MJX modules, so it is checked: if a step with constraint
 rows is traced and the replacement was never called (a changed MJX), the step raises instead of
 silently falling back; the pinned mujoco-mjx version is the one it was tested with.
 ``solver_loop="while"`` is stock ``mjx.step``. ``"unrolled_all"`` also unrolls the line search's
@@ -43,11 +46,12 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 from mujoco.mjx._src import forward as _mjx_forward
+from mujoco.mjx._src import scan as _mjx_scan
 from mujoco.mjx._src import smooth, support
 from mujoco.mjx._src import solver as _mjx_solver
 
-from tamarl_jax.envs import contact_solver, mass_matrix
-from tamarl_jax.envs.scene_config import MASS_OPS, SOLVER_LOOPS
+from tamarl_jax.envs import contact_solver, mass_matrix, tree_sums
+from tamarl_jax.envs.scene_config import MASS_OPS, SOLVER_LOOPS, TREE_OPS
 
 _LOCK = threading.RLock()  # the swap is module-global: one trace at a time goes through it
 
@@ -157,6 +161,32 @@ def _mass_ops(kind: str, calls: list):
         yield
 
 
+@contextlib.contextmanager
+def _tree_ops(kind: str, calls: list):
+    """While inside (``kind`` "gather", or "auto" on a GPU: :func:`resolve_tree_ops`), the tree scans of
+    MJX's ``scan`` module add children into parents with :func:`.tree_sums.segment_sum`; ``calls`` gets
+    one entry per use."""
+    if resolve_tree_ops(kind) == "mjx":
+        yield
+        return
+
+    def counted(*args, **kwargs):
+        calls.append("segment_sum")
+        return tree_sums.segment_sum(*args, **kwargs)
+
+    with _patched(_mjx_scan, jax=_View(jax, ops=_View(jax.ops, segment_sum=counted))):
+        yield
+
+
+def resolve_tree_ops(kind: str, backend: str | None = None) -> str:
+    """``"auto"`` is ``"gather"`` on a GPU and ``"mjx"`` elsewhere; other values are checked and returned."""
+    if kind not in TREE_OPS:
+        raise ValueError(f"tree_ops must be one of {TREE_OPS}, got {kind!r}")
+    if kind != "auto":
+        return kind
+    return "gather" if (backend or jax.default_backend()) == "gpu" else "mjx"
+
+
 def resolve_mass_ops(kind: str, backend: str | None = None) -> str:
     """``"auto"`` is ``"unrolled"`` on a GPU (1.4x there) and ``"mjx"`` elsewhere (the straight-line code
     is slower to compile and, on a CPU, to run); other values are checked and returned."""
@@ -167,15 +197,22 @@ def resolve_mass_ops(kind: str, backend: str | None = None) -> str:
     return "unrolled" if (backend or jax.default_backend()) == "gpu" else "mjx"
 
 
-def step(model: mjx.Model, data: mjx.Data, solver_loop: str = "exact", mass_ops: str = "auto") -> mjx.Data:
-    """``mjx.step(model, data)``, with the solver loop as ``solver_loop`` says and MJX's sparse
-    mass-matrix routines as ``mass_ops`` says (module doc)."""
+def step(model: mjx.Model, data: mjx.Data, solver_loop: str = "exact", mass_ops: str = "auto",
+         tree_ops: str = "mjx") -> mjx.Data:  # fmt: skip
+    """``mjx.step(model, data)``, with the solver loop as ``solver_loop`` says, MJX's sparse
+    mass-matrix routines as ``mass_ops`` says and its tree scans' sums as ``tree_ops`` says (module doc)."""
     if solver_loop not in SOLVER_LOOPS:
         raise ValueError(f"solver_loop must be one of {SOLVER_LOOPS}, got {solver_loop!r}")
-    mass_ops = resolve_mass_ops(mass_ops)
+    mass_ops, tree_ops = resolve_mass_ops(mass_ops), resolve_tree_ops(tree_ops)
     calls: list = []
-    with _mass_ops(mass_ops, calls):
+    tree_calls: list = []
+    with _mass_ops(mass_ops, calls), _tree_ops(tree_ops, tree_calls):
         out = _step(model, data, solver_loop)
+    if tree_ops == "gather" and not tree_calls:
+        raise RuntimeError(
+            "tree_ops='gather': MJX's tree scans did not call jax.ops.segment_sum while tracing (a "
+            "mujoco-mjx other than the pinned one?); use tree_ops='mjx'"
+        )
     if mass_ops == "unrolled" and support.is_sparse(model) and "factor_m" not in calls:
         raise RuntimeError(
             "mass_ops='unrolled': MJX's step did not call smooth.factor_m while tracing (a mujoco-mjx other "
@@ -218,7 +255,9 @@ def _step(model: mjx.Model, data: mjx.Data, solver_loop: str) -> mjx.Data:
 __all__ = [
     "MASS_OPS",
     "SOLVER_LOOPS",
+    "TREE_OPS",
     "resolve_mass_ops",
+    "resolve_tree_ops",
     "step",
     "unrolled_while_loop",
     "unrolled_while_loop_scan",

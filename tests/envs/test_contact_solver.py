@@ -1,4 +1,5 @@
-"""The exact contact solver (``solver_loop="exact"``) and the straight-line M routines (``mass_ops``).
+"""The exact contact solver (``solver_loop="exact"``), the straight-line M routines (``mass_ops``) and the
+gathered tree sums (``tree_ops``).
 
 References are independent of the code under test: float64 numpy (a brute-force search over active
 sets for the LCP, ``numpy.linalg`` for M), and MJX's own CG solver run to convergence.
@@ -17,7 +18,7 @@ from mujoco.mjx._src import forward as mjx_forward
 from mujoco.mjx._src import smooth, support
 from mujoco.mjx._src import solver as mjx_solver
 
-from tamarl_jax.envs import contact_solver, mass_matrix, physics, scene
+from tamarl_jax.envs import contact_solver, mass_matrix, physics, scene, tree_sums
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
 from contact_solver_probe import brute_force_lcp  # noqa: E402  (float64 search over active sets)
@@ -152,6 +153,63 @@ def test_unrolled_mass_ops_are_traced_or_the_step_fails(pressing_states, monkeyp
     monkeypatch.setattr(physics, "_mass_ops", lambda kind, calls: contextlib.nullcontext())
     with pytest.raises(RuntimeError, match="did not call smooth.factor_m"):
         jax.eval_shape(lambda dd: physics.step(mx, dd, "exact", "unrolled"), d)
+
+
+def test_gathered_segment_sum_equals_jax_segment_sum():
+    """Static ids with 0-4 rows per segment, ids out of range (dropped) and empty segments."""
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        n, rows = int(rng.integers(1, 9)), int(rng.integers(1, 15))
+        ids = rng.integers(-1, n + 1, rows)
+        x = jnp.asarray(rng.normal(size=(rows, 3, 2)), jnp.float32)
+        want = jax.ops.segment_sum(x, jnp.asarray(ids), n)
+        got = tree_sums.segment_sum(x, ids, n)
+        np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-6, err_msg=str(ids))
+    x = jnp.arange(6.0)
+    np.testing.assert_array_equal(tree_sums.segment_sum(x, np.arange(6), 6), x)  # one row each: a slice
+    np.testing.assert_array_equal(tree_sums.segment_sum(x, np.full(6, 9), 3), np.zeros(3))  # all out of range
+
+
+def _subtree_sums64(parent: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """float64 reference: every body's value plus those of all bodies below it."""
+    out = x.astype(np.float64).copy()
+    for b in range(len(parent) - 1, 0, -1):  # children have larger ids than their parents
+        out[parent[b]] += out[b]
+    return out
+
+
+def test_gathered_tree_sums_equal_mjx_and_float64(pressing_states):
+    """com_pos, crb and rne (MJX's three reverse tree scans) with tree_ops='gather' against MJX's scatters
+    and, for the composite inertias, against float64 subtree sums."""
+    mx, d = pressing_states
+
+    def routines(y):
+        y = smooth.com_pos(mx, y)
+        y = smooth.crb(mx, y)
+        y = smooth.rne(mx, smooth.com_vel(mx, y))
+        return y.subtree_com, y._impl.cinert, y._impl.crb, y.qfrc_bias
+
+    ref = [np.asarray(t) for t in jax.jit(jax.vmap(routines))(d)]
+    calls: list = []
+    with physics._tree_ops("gather", calls):
+        ours = [np.asarray(t) for t in jax.jit(jax.vmap(lambda y: routines(y)))(d)]
+    assert len(calls) >= 3  # every reverse scan adds children into parents at least once
+    for name, r, o in zip(("subtree_com", "cinert", "crb", "qfrc_bias"), ref, ours, strict=True):
+        np.testing.assert_allclose(o, r, rtol=1e-5, atol=1e-6 * np.abs(r).max(), err_msg=name)
+    parent = np.asarray(mx.body_parentid)
+    for k in range(BATCH):
+        want = _subtree_sums64(parent, ours[1][k])
+        want[0] = 0.0  # MJX zeroes the world body's composite inertia
+        np.testing.assert_allclose(ours[2][k], want, rtol=1e-5, atol=1e-6 * np.abs(want).max())
+
+
+def test_gathered_tree_sums_are_traced_or_the_step_fails(pressing_states, monkeypatch):
+    mx, _ = pressing_states
+    d = mjx.make_data(mx)
+    jax.eval_shape(lambda dd: physics.step(mx, dd, "exact", "mjx", "gather"), d)
+    monkeypatch.setattr(physics, "_tree_ops", lambda kind, calls: contextlib.nullcontext())
+    with pytest.raises(RuntimeError, match="did not call jax.ops.segment_sum"):
+        jax.eval_shape(lambda dd: physics.step(mx, dd, "exact", "mjx", "gather"), d)
 
 
 def test_solve_records_unsettled_active_sets_in_solver_niter(pressing_states):

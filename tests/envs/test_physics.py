@@ -100,6 +100,22 @@ def test_unknown_solver_loop_is_rejected(simple_model):
         physics.step(mx, mjx.make_data(mx), "unrolled", "scatter")
     with pytest.raises(ValueError, match="mass_ops must be one of"):
         scene.make_scene_config("simple", mass_ops="dense")
+    with pytest.raises(ValueError, match="tree_ops must be one of"):
+        physics.step(mx, mjx.make_data(mx), "exact", "mjx", "scatter")
+    with pytest.raises(ValueError, match="tree_ops must be one of"):
+        scene.make_scene_config("simple", tree_ops="unrolled")
+
+
+def test_auto_tree_ops_gather_on_a_gpu_only():
+    assert physics.resolve_tree_ops("auto", "gpu") == "gather"
+    assert physics.resolve_tree_ops("auto", "cpu") == "mjx"
+    assert physics.resolve_tree_ops("gather", "cpu") == "gather"
+    from mujoco.mjx._src import scan
+
+    stock = scan.jax.ops.segment_sum
+    with physics._tree_ops("gather", []):
+        assert scan.jax.ops.segment_sum is not stock
+    assert scan.jax.ops.segment_sum is stock  # put back
 
 
 def test_auto_mass_ops_are_unrolled_on_a_gpu_only():

@@ -1,0 +1,304 @@
+"""Which MJX routines do one physics step's GPU kernels belong to, and what does each cost? (not a test)
+
+    # on the GPU: the optimized HLO of jit(scan(vmap(physics.step))) and one profiled call under ncu
+    ncu --profile-from-start off --metrics gpu__time_duration.sum --csv \\
+        python3 benchmarks/physics_kernels.py run --scenario simple --batch 16384 --hlo $OUT/hlo.txt.gz \\
+        > $OUT/ncu.csv
+    # anywhere: GPU time and kernel count per routine
+    python3 benchmarks/physics_kernels.py summarize $OUT/hlo.txt.gz $OUT/ncu.csv --json $OUT/kernels.json
+
+Why: ``benchmarks/physics_phases.py`` times prefixes of the step, which says how much each phase adds
+but not which of its routines, nor how much of a phase is kernels launched one after another (every
+level of MJX's tree scans is its own small kernel). Here each MJX routine of the step (kinematics,
+com_pos, crb, factor_m, collision, make_constraint, com_vel, passive, rne, solve_m, the contact solve,
+euler, ...) is wrapped in a ``jax.named_scope`` while the step is traced, so the optimized HLO's
+``op_name`` of every fusion names the routines it came from; ncu measures each kernel's GPU time; the
+summary joins the two by kernel name. ``run`` also times the same call without the profiler: wall time
+minus the kernels' summed time is what launches and gaps between kernels cost.
+
+Only the call between ``cudaProfilerStart`` and ``cudaProfilerStop`` is profiled (ncu's
+``--profile-from-start off``), on the state reached after ``--warm`` physics steps of random section
+commands (arms pressing on the casing; stepped by the same program, so one compile), as in
+``physics_phases.py``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import csv
+import ctypes
+import functools
+import glob
+import gzip
+import io
+import json
+import os
+import re
+import sys
+import time
+from collections import defaultdict
+
+# Routines wrapped in a named scope while the step is traced: (module path, attribute). Nested calls
+# (solve_m inside euler, mul_m inside the contact solve) show as a chain, e.g. "euler>solve_m".
+ROUTINES = (
+    ("smooth", "kinematics"), ("smooth", "com_pos"), ("smooth", "crb"), ("smooth", "factor_m"),
+    ("smooth", "solve_m"), ("smooth", "transmission"), ("smooth", "com_vel"), ("smooth", "rne"),
+    ("smooth", "tendon"), ("smooth", "tendon_bias"), ("support", "mul_m"), ("support", "jac"),
+    ("passive", "passive"), ("collision_driver", "collision"), ("constraint", "make_constraint"),
+    ("sensor", "sensor_pos"), ("sensor", "sensor_vel"), ("sensor", "sensor_acc"),
+)  # fmt: skip
+# Scopes MJX names itself (forward.py's named_scope) and ours: kept in the chains too.
+KNOWN = {name for _, name in ROUTINES} | {
+    "fwd_position", "fwd_velocity", "fwd_actuation", "fwd_acceleration", "solve", "euler", "_advance",
+    "_integrate_pos", "contact_solve",
+}  # fmt: skip
+
+
+@contextlib.contextmanager
+def scoped_routines():
+    """While inside, each routine of ``ROUTINES`` runs inside ``jax.named_scope(<its name>)``.
+
+    Wraps whatever the module holds when entered (so ``physics``'s own swaps, entered first, are the
+    ones wrapped) and puts it back when left."""
+    import jax
+    from mujoco.mjx._src import collision_driver, constraint, passive, sensor, smooth, support
+
+    from tamarl_jax.envs import mass_matrix
+
+    mods = dict(smooth=smooth, support=support, passive=passive, collision_driver=collision_driver,
+                constraint=constraint, sensor=sensor, mass_matrix=mass_matrix)  # fmt: skip
+    # physics.step installs mass_matrix's routines over smooth's/support's while it traces (reading
+    # them from mass_matrix then), so those are wrapped at their source too.
+    routines = ROUTINES + (("mass_matrix", "factor_m"), ("mass_matrix", "solve_m"), ("mass_matrix", "mul_m"))
+    saved = []
+    for mod_name, attr in routines:
+        mod = mods[mod_name]
+        fn = getattr(mod, attr)
+
+        @functools.wraps(fn)  # physics.step checks its swaps were called by their __name__
+        def wrapped(*args, _fn=fn, _name=attr, **kwargs):
+            with jax.named_scope(_name):
+                return _fn(*args, **kwargs)
+
+        saved.append((mod, attr, fn))
+        setattr(mod, attr, wrapped)
+    try:
+        yield
+    finally:
+        for mod, attr, fn in reversed(saved):
+            setattr(mod, attr, fn)
+
+
+def _cudart():
+    """libcudart for cudaProfilerStart/Stop (the one JAX's CUDA wheels bring, else the system's)."""
+    candidates = []
+    for p in sys.path:
+        candidates += glob.glob(os.path.join(p, "nvidia", "cuda_runtime", "lib", "libcudart.so*"))
+    candidates += ["libcudart.so.12", "libcudart.so"]
+    for c in candidates:
+        try:
+            return ctypes.CDLL(c)
+        except OSError:
+            continue
+    return None
+
+
+def run(args) -> dict:
+    # isort: off
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    import tamarl_jax  # noqa: F401  (sets the XLA CPU flag; must come before jax)
+
+    # isort: on
+    import jax
+    import jax.numpy as jnp
+    from _cli import parse_overrides
+    from env import _commands, best_of
+    from mujoco import mjx
+
+    from tamarl_jax.envs import contact_solver, physics, scene
+
+    jax.config.update("jax_enable_compilation_cache", False)
+    cfg = scene.make_scene_config(args.scenario, **parse_overrides(args.set))
+    model, index = scene.build_model(cfg)
+    mx = mjx.put_model(model)
+    ctrl = jnp.asarray(_commands(index, args.batch, args.seed), jnp.float32)
+    d0 = jax.jit(jax.vmap(lambda c: mjx.make_data(mx).replace(ctrl=c)))(ctrl)
+    solve = contact_solver.solve
+
+    def named_solve(m, d):
+        with jax.named_scope("contact_solve"):
+            return solve(m, d)
+
+    def rollout(d):
+        step = lambda y: physics.step(mx, y, cfg.solver_loop, cfg.mass_ops, cfg.tree_ops)  # noqa: E731
+        return jax.lax.scan(lambda c, _: (jax.vmap(step)(c), None), d, None, length=args.steps)[0]
+
+    # physics.step enters its own swaps while tracing; ours wrap the module attributes it calls.
+    contact_solver.solve = named_solve
+    try:
+        with scoped_routines():
+            lowered = jax.jit(rollout).lower(d0)
+    finally:
+        contact_solver.solve = solve
+    t0 = time.perf_counter()
+    exe = lowered.compile()
+    compile_s = time.perf_counter() - t0
+    text = exe.as_text()
+    with gzip.open(args.hlo, "wt") as f:
+        f.write(text)
+    d = d0
+    for _ in range(max(1, -(-args.warm // args.steps))):  # the warm-up steps, by the program itself
+        d = exe(d)
+    state = {"d": jax.block_until_ready(d)}
+
+    def call() -> float:
+        t = time.perf_counter()
+        state["d"] = jax.block_until_ready(exe(state["d"]))
+        return time.perf_counter() - t
+
+    wall = best_of(call, args.repeats, 1.0)
+    lib = _cudart()
+    profiled = bool(lib is not None and jax.default_backend() == "gpu")
+    if profiled:
+        lib.cudaProfilerStart()
+    call()
+    if profiled:
+        lib.cudaProfilerStop()
+    dev = jax.devices()[0]
+    out = dict(device=f"{dev.platform}:{dev.device_kind}", jax=jax.__version__, scenario=args.scenario,
+               batch=args.batch, steps=args.steps, warm=args.warm, solver_loop=cfg.solver_loop,
+               mass_ops=physics.resolve_mass_ops(cfg.mass_ops),
+               tree_ops=physics.resolve_tree_ops(cfg.tree_ops), compile_s=compile_s, call_s=wall,
+               us_per_env_step=wall / (args.steps * args.batch) * 1e6, profiled_region=profiled)  # fmt: skip
+    print(f"# {out}", file=sys.stderr, flush=True)  # stdout is ncu's CSV
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=1)
+    return out
+
+
+# ------------------------------------------------------------------------------------------ summary
+_KERNEL_OPS = (
+    "fusion|custom-call|copy|transpose|sort|scatter|gather|reduce|dynamic-update-slice|"
+    "dynamic-slice|concatenate|select-and-scatter"
+)
+_INSTR = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*?\b(" + _KERNEL_OPS + r")\(")
+_OPNAME = re.compile(r'op_name="([^"]*)"')
+_COMP = re.compile(r"^\s*(?:ENTRY\s+)?%?([\w.\-]+)\s.*\{\s*$")
+_CALLS = re.compile(r"calls=%?([\w.\-]+)")
+
+
+def scope_chain(op_name: str) -> str:
+    """'jit(rollout)/while/body/vmap(...)/fwd_position/kinematics/mul' -> 'fwd_position>kinematics'."""
+    parts = [p for p in re.split(r"/", op_name) if p in KNOWN]
+    return ">".join(parts) or "(other)"
+
+
+def hlo_scopes(text: str) -> dict[str, str]:
+    """{instruction name: scope chain} for every top-level instruction that launches a kernel.
+
+    A fusion's scope is the most common chain among the instructions of its fused computation (its
+    own metadata is its root's, which for a multi-output fusion is a tuple without one)."""
+    comp_chains: dict[str, list[str]] = defaultdict(list)
+    instr: dict[str, tuple[str | None, str]] = {}
+    current = None
+    for line in text.splitlines():
+        m = _COMP.match(line)
+        if m and "=" not in line.split("{")[0]:
+            current = m.group(1)
+            continue
+        op = _OPNAME.search(line)
+        if current is not None and op:
+            comp_chains[current].append(scope_chain(op.group(1)))
+        im = _INSTR.match(line)
+        if im:
+            calls = _CALLS.search(line)
+            own = scope_chain(op.group(1)) if op else "(other)"
+            instr[im.group(1)] = (calls.group(1) if calls else None, own)
+    out = {}
+    for name, (called, own) in instr.items():
+        chains = [c for c in comp_chains.get(called, []) if c != "(other)"] if called else []
+        out[name] = max(set(chains), key=chains.count) if chains else own
+    return out
+
+
+_UNITS = {"ns": 1e-3, "nsecond": 1e-3, "us": 1.0, "usecond": 1.0, "ms": 1e3, "msecond": 1e3}
+
+
+def _kernel_key(name: str) -> str:
+    return re.sub(r"[.\-]", "_", name)
+
+
+def summarize(hlo_path: str, csv_path: str, meta: dict | None = None) -> dict:
+    with gzip.open(hlo_path, "rt") as f:
+        scopes = {_kernel_key(k): v for k, v in hlo_scopes(f.read()).items()}
+    with open(csv_path) as f:
+        lines = [ln for ln in f if ln.startswith('"')]  # ncu's CSV rows; its own log lines start with ==
+    rows = list(csv.DictReader(io.StringIO("".join(lines))))
+    per_scope: dict[str, list[float]] = defaultdict(lambda: [0.0, 0])
+    unmatched: dict[str, list[float]] = defaultdict(lambda: [0.0, 0])
+    kernels = 0
+    for r in rows:
+        if r.get("Metric Name") != "gpu__time_duration.sum":
+            continue
+        name, unit = r["Kernel Name"], r["Metric Unit"]
+        t = float(r["Metric Value"].replace(",", "")) * _UNITS[unit]
+        key = _kernel_key(name.split("(")[0].strip())
+        scope = scopes.get(key)
+        if scope is None:  # cuBLAS/cuSOLVER kernels and anything not named after an HLO instruction
+            scope = "(library kernel)"
+            unmatched[name[:60]][0] += t
+            unmatched[name[:60]][1] += 1
+        per_scope[scope][0] += t
+        per_scope[scope][1] += 1
+        kernels += 1
+    total = sum(v[0] for v in per_scope.values())
+    table = sorted(((k, v[0], v[1]) for k, v in per_scope.items()), key=lambda x: -x[1])
+    steps = (meta or {}).get("steps")
+    print(f"{'scope':>44} {'GPU us':>10} {'share':>6} {'kernels':>8}" + (" kernels/step" if steps else ""))
+    for k, t, n in table:
+        print(f"{k:>44} {t:10.1f} {100 * t / total:5.1f}% {n:8d}" + (f" {n / steps:12.1f}" if steps else ""))
+    scopes = [dict(scope=k, gpu_us=t, kernels=n) for k, t, n in table]
+    summary = dict(kernels=kernels, gpu_us=total, scopes=scopes, library_kernels=dict(unmatched))
+    if meta:
+        wall_us = meta["call_s"] * 1e6
+        summary.update(meta=meta, wall_us=wall_us, gap_share=1 - total / wall_us)
+        print(
+            f"# {kernels} kernels, {total:,.0f} us of GPU time in one call against {wall_us:,.0f} us of "
+            f"wall time unprofiled: launches and gaps {100 * (1 - total / wall_us):.0f}% of the call"
+        )
+    return summary
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("run", help="compile, dump the HLO, time, profile one call")
+    r.add_argument("--scenario", default="simple")
+    r.add_argument("--batch", type=int, default=16384)
+    r.add_argument("--steps", type=int, default=2, help="physics steps per call (kernels repeat per step)")
+    r.add_argument("--warm", type=int, default=40)
+    r.add_argument("--repeats", type=int, default=5)
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="SceneConfig overrides")
+    r.add_argument("--hlo", required=True, help="where the optimized HLO text goes (.gz)")
+    r.add_argument("--json", default=None, help="timings of the run")
+    s = sub.add_parser("summarize", help="join the HLO's scopes with ncu's kernel times")
+    s.add_argument("hlo")
+    s.add_argument("csv")
+    s.add_argument("--meta", default=None, help="the run's --json, for wall time and steps")
+    s.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    if args.cmd == "run":
+        return run(args)
+    meta = json.load(open(args.meta)) if args.meta else None
+    out = summarize(args.hlo, args.csv, meta)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=1)
+    return out
+
+
+if __name__ == "__main__":
+    main()

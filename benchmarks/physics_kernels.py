@@ -131,7 +131,7 @@ def run(args) -> dict:
             return solve(m, d)
 
     def rollout(d):
-        step = lambda y: physics.step(mx, y, cfg.solver_loop, cfg.mass_ops, cfg.tree_ops)  # noqa: E731
+        step = lambda y: physics.step(mx, y, cfg.solver_loop, cfg.mass_ops, cfg.scatters)  # noqa: E731
         return jax.lax.scan(lambda c, _: (jax.vmap(step)(c), None), d, None, length=args.steps)[0]
 
     # physics.step enters its own swaps while tracing; ours wrap the module attributes it calls.
@@ -169,7 +169,7 @@ def run(args) -> dict:
     out = dict(device=f"{dev.platform}:{dev.device_kind}", jax=jax.__version__, scenario=args.scenario,
                batch=args.batch, steps=args.steps, warm=args.warm, solver_loop=cfg.solver_loop,
                mass_ops=physics.resolve_mass_ops(cfg.mass_ops),
-               tree_ops=physics.resolve_tree_ops(cfg.tree_ops), compile_s=compile_s, call_s=wall,
+               scatters=physics.resolve_scatters(cfg.scatters), compile_s=compile_s, call_s=wall,
                us_per_env_step=wall / (args.steps * args.batch) * 1e6, profiled_region=profiled)  # fmt: skip
     print(f"# {out}", file=sys.stderr, flush=True)  # stdout is ncu's CSV
     if args.json:

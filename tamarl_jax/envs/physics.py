@@ -1,5 +1,6 @@
 """One MJX physics step with the scene's constraint solver (``solver_loop``), mass-matrix routines
-(``mass_ops``) and tree-scan sums (``tree_ops``), swapped into MJX's pipeline while the step is traced.
+(``mass_ops``) and static-index scatters (``scatters``), swapped into MJX's pipeline while the step is
+traced.
 
 ``solver_loop="exact"`` (default) replaces MJX's iterative solver by the exact contact-space solution of
 the same problem (:mod:`.contact_solver`; frictionless contacts only, which is all the scene has).
@@ -8,9 +9,9 @@ multiply by M with the same arithmetic written out per environment (:mod:`.mass_
 one H100 at batch 16384: ``simple`` 2.99M physics steps/s against 1.94M for MJX's CG-3 with the
 unrolled loop below, ``complex`` 0.83M against 0.68M, and contact forces at the optimum of MuJoCo's problem
 where CG-3 stopped far from it (``benchmarks/contact_solver_probe.py``; ``benchmarks/RESULTS.md``,
-session 22). ``tree_ops="gather"`` (``"auto"``: on a GPU) adds the children's results into their parents
-in MJX's reverse tree scans (``com_pos``, ``crb``, ``rne``) with static gathers instead of scatter-adds
-(:mod:`.tree_sums`).
+session 22). ``scatters="gather"`` (``"auto"``: on a GPU) replaces the scatters whose indices are fixed when
+the model is built (the tree scans' children-to-parent sums, the hinge quaternions of ``kinematics``,
+the armature on M's diagonal) by gathers (:mod:`.static_scatters`).
 
 ``solver_loop="unrolled"``: MJX's CG/Newton solver (``mujoco.mjx._src.solver.solve``) runs its
 ``iterations`` in a ``lax.while_loop`` that stops on a tolerance. Under ``vmap`` that loop runs until
@@ -25,8 +26,9 @@ makes over the same 20 steps (``benchmarks/solver_loop_probe.py``; ``benchmarks/
 
 How: while ``mjx.step`` is traced, names inside MJX's modules are swapped (the solver module's ``jax``
 for a view whose ``lax.while_loop`` is the unrolled loop; the forward module's ``solver`` for a view
-whose ``solve`` is the exact one; ``smooth.factor_m``, ``smooth.solve_m`` and ``support.mul_m``; the scan
-module's ``jax`` for a view whose ``ops.segment_sum`` is the gathered one), and swapped back afterwards.
+whose ``solve`` is the exact one; ``smooth.factor_m``, ``smooth.solve_m`` and ``support.mul_m``; the
+scan module's ``jax`` for a view whose ``ops.segment_sum`` is the gathered one; ``smooth``'s ``math``
+and ``support`` for views with the gathered quaternion and ``make_m``), and swapped back afterwards.
 This touches private MJX modules, so it is checked: if a step with constraint
 rows is traced and the replacement was never called (a changed MJX), the step raises instead of
 silently falling back; the pinned mujoco-mjx version is the one it was tested with.
@@ -44,15 +46,17 @@ import threading
 
 import jax
 import jax.numpy as jnp
+import mujoco
 from mujoco import mjx
 from mujoco.mjx._src import forward as _mjx_forward
 from mujoco.mjx._src import scan as _mjx_scan
 from mujoco.mjx._src import smooth, support
 from mujoco.mjx._src import solver as _mjx_solver
 
-from tamarl_jax.envs import contact_solver, mass_matrix, tree_sums
-from tamarl_jax.envs.scene_config import MASS_OPS, SOLVER_LOOPS, TREE_OPS
+from tamarl_jax.envs import contact_solver, mass_matrix, static_scatters
+from tamarl_jax.envs.scene_config import MASS_OPS, SCATTERS, SOLVER_LOOPS
 
+_HINGE = int(mujoco.mjtJoint.mjJNT_HINGE)
 _LOCK = threading.RLock()  # the swap is module-global: one trace at a time goes through it
 
 
@@ -162,26 +166,33 @@ def _mass_ops(kind: str, calls: list):
 
 
 @contextlib.contextmanager
-def _tree_ops(kind: str, calls: list):
-    """While inside (``kind`` "gather", or "auto" on a GPU: :func:`resolve_tree_ops`), the tree scans of
-    MJX's ``scan`` module add children into parents with :func:`.tree_sums.segment_sum`; ``calls`` gets
-    one entry per use."""
-    if resolve_tree_ops(kind) == "mjx":
+def _scatters(kind: str, calls: list):
+    """While inside (``kind`` "gather", or "auto" on a GPU: :func:`resolve_scatters`), MJX's static-index
+    scatters are those of :mod:`.static_scatters`: the tree scans' ``segment_sum`` (``scan``), the hinge
+    quaternion and ``make_m`` (``smooth``); ``calls`` gets each one's name when it is traced."""
+    if resolve_scatters(kind) == "mjx":
         yield
         return
 
-    def counted(*args, **kwargs):
-        calls.append("segment_sum")
-        return tree_sums.segment_sum(*args, **kwargs)
+    def counted(fn):
+        def wrapped(*args, **kwargs):
+            calls.append(fn.__name__)
+            return fn(*args, **kwargs)
 
-    with _patched(_mjx_scan, jax=_View(jax, ops=_View(jax.ops, segment_sum=counted))):
+        return wrapped
+
+    ops = _View(jax.ops, segment_sum=counted(static_scatters.segment_sum))
+    quat = counted(static_scatters.axis_angle_to_quat)
+    math = _View(smooth.math, axis_angle_to_quat=quat)
+    sup = _View(smooth.support, make_m=counted(static_scatters.make_m))
+    with _patched(_mjx_scan, jax=_View(jax, ops=ops)), _patched(smooth, math=math, support=sup):
         yield
 
 
-def resolve_tree_ops(kind: str, backend: str | None = None) -> str:
+def resolve_scatters(kind: str, backend: str | None = None) -> str:
     """``"auto"`` is ``"gather"`` on a GPU and ``"mjx"`` elsewhere; other values are checked and returned."""
-    if kind not in TREE_OPS:
-        raise ValueError(f"tree_ops must be one of {TREE_OPS}, got {kind!r}")
+    if kind not in SCATTERS:
+        raise ValueError(f"scatters must be one of {SCATTERS}, got {kind!r}")
     if kind != "auto":
         return kind
     return "gather" if (backend or jax.default_backend()) == "gpu" else "mjx"
@@ -198,21 +209,25 @@ def resolve_mass_ops(kind: str, backend: str | None = None) -> str:
 
 
 def step(model: mjx.Model, data: mjx.Data, solver_loop: str = "exact", mass_ops: str = "auto",
-         tree_ops: str = "mjx") -> mjx.Data:  # fmt: skip
+         scatters: str = "mjx") -> mjx.Data:  # fmt: skip
     """``mjx.step(model, data)``, with the solver loop as ``solver_loop`` says, MJX's sparse
-    mass-matrix routines as ``mass_ops`` says and its tree scans' sums as ``tree_ops`` says (module doc)."""
+    mass-matrix routines as ``mass_ops`` says and its static-index scatters as ``scatters`` says (module
+    doc)."""
     if solver_loop not in SOLVER_LOOPS:
         raise ValueError(f"solver_loop must be one of {SOLVER_LOOPS}, got {solver_loop!r}")
-    mass_ops, tree_ops = resolve_mass_ops(mass_ops), resolve_tree_ops(tree_ops)
+    mass_ops, scatters = resolve_mass_ops(mass_ops), resolve_scatters(scatters)
     calls: list = []
     tree_calls: list = []
-    with _mass_ops(mass_ops, calls), _tree_ops(tree_ops, tree_calls):
+    with _mass_ops(mass_ops, calls), _scatters(scatters, tree_calls):
         out = _step(model, data, solver_loop)
-    if tree_ops == "gather" and not tree_calls:
-        raise RuntimeError(
-            "tree_ops='gather': MJX's tree scans did not call jax.ops.segment_sum while tracing (a "
-            "mujoco-mjx other than the pinned one?); use tree_ops='mjx'"
-        )
+    if scatters == "gather":
+        hinges = (model.jnt_type == _HINGE).any()
+        want = {"segment_sum", "make_m"} | ({"axis_angle_to_quat"} if hinges else set())
+        if missing := want - set(tree_calls):
+            raise RuntimeError(
+                f"scatters='gather': MJX's step did not call {sorted(missing)} while tracing (a mujoco-mjx "
+                "other than the pinned one?); use scatters='mjx'"
+            )
     if mass_ops == "unrolled" and support.is_sparse(model) and "factor_m" not in calls:
         raise RuntimeError(
             "mass_ops='unrolled': MJX's step did not call smooth.factor_m while tracing (a mujoco-mjx other "
@@ -255,9 +270,9 @@ def _step(model: mjx.Model, data: mjx.Data, solver_loop: str) -> mjx.Data:
 __all__ = [
     "MASS_OPS",
     "SOLVER_LOOPS",
-    "TREE_OPS",
+    "SCATTERS",
     "resolve_mass_ops",
-    "resolve_tree_ops",
+    "resolve_scatters",
     "step",
     "unrolled_while_loop",
     "unrolled_while_loop_scan",

@@ -30,7 +30,7 @@ import numpy as np
 
 SOLVER_LOOPS = ("unrolled", "unrolled_all", "while", "exact")  # how .physics.step runs the constraint solver
 MASS_OPS = ("auto", "mjx", "unrolled")  # MJX's sparse M routines: scatters or straight-line (.mass_matrix)
-TREE_OPS = ("auto", "mjx", "gather")  # tree scans' child-to-parent sums: scatters or gathers (.tree_sums)
+SCATTERS = ("auto", "mjx", "gather")  # MJX's static-index scatters, or gathers (.static_scatters)
 
 
 @dataclass(frozen=True)
@@ -134,10 +134,10 @@ class SceneConfig:
     # arithmetic; 1.4x the physics steps/s on an H100 with "exact", slower to compile and, on a CPU, to
     # run), "mjx" keeps MJX's scatters, "auto" (default): "unrolled" on a GPU, "mjx" otherwise
     mass_ops: str = "auto"
-    # the children-to-parent sums of MJX's tree scans (com_pos, crb, rne): "gather" writes them as static
-    # gathers (.tree_sums; the same terms), "mjx" (default until measured on a GPU) keeps MJX's
-    # scatter-adds, "auto": "gather" on a GPU, "mjx" otherwise
-    tree_ops: str = "mjx"
+    # MJX's scatters with indices fixed by the model (tree scans' child-to-parent sums, hinge quaternions,
+    # M's armature): "gather" writes them as gathers (.static_scatters; the same terms), "mjx" (default
+    # until measured on a GPU) keeps MJX's scatters, "auto": "gather" on a GPU, "mjx" otherwise
+    scatters: str = "mjx"
     jacobian: str = "auto"  # dense | sparse | auto (MJX: sparse when nv >= 60)
     eulerdamp: bool = True  # implicit joint damping in Euler (one more factorization of M per step)
     gravity: float = 0.0  # m/s^2; arms are taken as gravity-compensated (see module doc)
@@ -172,8 +172,8 @@ class SceneConfig:
             )
         if self.mass_ops not in MASS_OPS:
             raise ValueError(f"mass_ops must be one of {MASS_OPS}, got {self.mass_ops!r}")
-        if self.tree_ops not in TREE_OPS:
-            raise ValueError(f"tree_ops must be one of {TREE_OPS}, got {self.tree_ops!r}")
+        if self.scatters not in SCATTERS:
+            raise ValueError(f"scatters must be one of {SCATTERS}, got {self.scatters!r}")
         if not (isinstance(self.obstacle_shift, int | float) and 0 <= self.obstacle_shift < math.inf):
             raise ValueError(f"obstacle_shift must be a finite number >= 0, got {self.obstacle_shift!r}")
 

@@ -1,5 +1,5 @@
 """The exact contact solver (``solver_loop="exact"``), the straight-line M routines (``mass_ops``) and the
-gathered tree sums (``tree_ops``).
+gathered tree sums (``scatters``).
 
 References are independent of the code under test: float64 numpy (a brute-force search over active
 sets for the LCP, ``numpy.linalg`` for M), and MJX's own CG solver run to convergence.
@@ -18,7 +18,7 @@ from mujoco.mjx._src import forward as mjx_forward
 from mujoco.mjx._src import smooth, support
 from mujoco.mjx._src import solver as mjx_solver
 
-from tamarl_jax.envs import contact_solver, mass_matrix, physics, scene, tree_sums
+from tamarl_jax.envs import contact_solver, mass_matrix, physics, scene, static_scatters
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
 from contact_solver_probe import brute_force_lcp  # noqa: E402  (float64 search over active sets)
@@ -163,14 +163,32 @@ def test_gathered_segment_sum_equals_jax_segment_sum():
         ids = rng.integers(-1, n + 1, rows)
         x = jnp.asarray(rng.normal(size=(rows, 3, 2)), jnp.float32)
         want = jax.ops.segment_sum(x, jnp.asarray(ids), n)
-        got = tree_sums.segment_sum(x, ids, n)
+        got = static_scatters.segment_sum(x, ids, n)
         np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-6, err_msg=str(ids))
     x = jnp.arange(6.0)
-    np.testing.assert_array_equal(tree_sums.segment_sum(x, np.arange(6), 6), x)  # one row each: a slice
-    np.testing.assert_array_equal(tree_sums.segment_sum(x, np.full(6, 9), 3), np.zeros(3))  # all out of range
+    np.testing.assert_array_equal(static_scatters.segment_sum(x, np.arange(6), 6), x)  # one row each: a slice
+    np.testing.assert_array_equal(
+        static_scatters.segment_sum(x, np.full(6, 9), 3), np.zeros(3)
+    )  # ids too large
 
 
-def _subtree_sums64(parent: np.ndarray, x: np.ndarray) -> np.ndarray:
+def test_gathered_quaternion_and_diagonal_add_equal_mjx():
+    from mujoco.mjx._src import math as mjx_math
+
+    rng = np.random.default_rng(1)
+    for _ in range(10):
+        axis, angle = jnp.asarray(rng.normal(size=3), jnp.float32), jnp.float32(rng.normal() * 3)
+        np.testing.assert_array_equal(static_scatters.axis_angle_to_quat(axis, angle),
+                                      mjx_math.axis_angle_to_quat(axis, angle))  # fmt: skip
+    x, v = (
+        jnp.asarray(rng.normal(size=(7, 2)), jnp.float32),
+        jnp.asarray(rng.normal(size=(3, 2)), jnp.float32),
+    )
+    for idx in (np.array([0, 4, 6]), np.array([5, 1, 2]), np.array([2, 2, 3])):  # the last: repeated ids
+        np.testing.assert_allclose(static_scatters.add_at(x, idx, v), x.at[idx].add(v), rtol=1e-6, atol=1e-6)
+
+
+def _substatic_scatters64(parent: np.ndarray, x: np.ndarray) -> np.ndarray:
     """float64 reference: every body's value plus those of all bodies below it."""
     out = x.astype(np.float64).copy()
     for b in range(len(parent) - 1, 0, -1):  # children have larger ids than their parents
@@ -178,37 +196,39 @@ def _subtree_sums64(parent: np.ndarray, x: np.ndarray) -> np.ndarray:
     return out
 
 
-def test_gathered_tree_sums_equal_mjx_and_float64(pressing_states):
-    """com_pos, crb and rne (MJX's three reverse tree scans) with tree_ops='gather' against MJX's scatters
+def test_gathered_static_scatters_equal_mjx_and_float64(pressing_states):
+    """kinematics, com_pos, crb and rne (MJX's tree scans) with scatters='gather' against MJX's scatters
     and, for the composite inertias, against float64 subtree sums."""
     mx, d = pressing_states
 
     def routines(y):
-        y = smooth.com_pos(mx, y)
+        y = smooth.com_pos(mx, smooth.kinematics(mx, y))
         y = smooth.crb(mx, y)
         y = smooth.rne(mx, smooth.com_vel(mx, y))
-        return y.subtree_com, y._impl.cinert, y._impl.crb, y.qfrc_bias
+        return y.subtree_com, y._impl.cinert, y._impl.crb, y.qfrc_bias, y.xquat, y._impl.M
 
     ref = [np.asarray(t) for t in jax.jit(jax.vmap(routines))(d)]
     calls: list = []
-    with physics._tree_ops("gather", calls):
+    with physics._scatters("gather", calls):
         ours = [np.asarray(t) for t in jax.jit(jax.vmap(lambda y: routines(y)))(d)]
-    assert len(calls) >= 3  # every reverse scan adds children into parents at least once
-    for name, r, o in zip(("subtree_com", "cinert", "crb", "qfrc_bias"), ref, ours, strict=True):
+    assert {"segment_sum", "axis_angle_to_quat", "make_m"} <= set(calls)
+    for name, r, o in zip(
+        ("subtree_com", "cinert", "crb", "qfrc_bias", "xquat", "M"), ref, ours, strict=True
+    ):
         np.testing.assert_allclose(o, r, rtol=1e-5, atol=1e-6 * np.abs(r).max(), err_msg=name)
     parent = np.asarray(mx.body_parentid)
     for k in range(BATCH):
-        want = _subtree_sums64(parent, ours[1][k])
+        want = _substatic_scatters64(parent, ours[1][k])
         want[0] = 0.0  # MJX zeroes the world body's composite inertia
         np.testing.assert_allclose(ours[2][k], want, rtol=1e-5, atol=1e-6 * np.abs(want).max())
 
 
-def test_gathered_tree_sums_are_traced_or_the_step_fails(pressing_states, monkeypatch):
+def test_gathered_static_scatters_are_traced_or_the_step_fails(pressing_states, monkeypatch):
     mx, _ = pressing_states
     d = mjx.make_data(mx)
     jax.eval_shape(lambda dd: physics.step(mx, dd, "exact", "mjx", "gather"), d)
-    monkeypatch.setattr(physics, "_tree_ops", lambda kind, calls: contextlib.nullcontext())
-    with pytest.raises(RuntimeError, match="did not call jax.ops.segment_sum"):
+    monkeypatch.setattr(physics, "_scatters", lambda kind, calls: contextlib.nullcontext())
+    with pytest.raises(RuntimeError, match=r"did not call \['axis_angle_to_quat', 'make_m', 'segment_sum'\]"):
         jax.eval_shape(lambda dd: physics.step(mx, dd, "exact", "mjx", "gather"), d)
 
 

@@ -100,20 +100,20 @@ def test_unknown_solver_loop_is_rejected(simple_model):
         physics.step(mx, mjx.make_data(mx), "unrolled", "scatter")
     with pytest.raises(ValueError, match="mass_ops must be one of"):
         scene.make_scene_config("simple", mass_ops="dense")
-    with pytest.raises(ValueError, match="tree_ops must be one of"):
+    with pytest.raises(ValueError, match="scatters must be one of"):
         physics.step(mx, mjx.make_data(mx), "exact", "mjx", "scatter")
-    with pytest.raises(ValueError, match="tree_ops must be one of"):
-        scene.make_scene_config("simple", tree_ops="unrolled")
+    with pytest.raises(ValueError, match="scatters must be one of"):
+        scene.make_scene_config("simple", scatters="unrolled")
 
 
-def test_auto_tree_ops_gather_on_a_gpu_only():
-    assert physics.resolve_tree_ops("auto", "gpu") == "gather"
-    assert physics.resolve_tree_ops("auto", "cpu") == "mjx"
-    assert physics.resolve_tree_ops("gather", "cpu") == "gather"
+def test_auto_scatters_gather_on_a_gpu_only():
+    assert physics.resolve_scatters("auto", "gpu") == "gather"
+    assert physics.resolve_scatters("auto", "cpu") == "mjx"
+    assert physics.resolve_scatters("gather", "cpu") == "gather"
     from mujoco.mjx._src import scan
 
     stock = scan.jax.ops.segment_sum
-    with physics._tree_ops("gather", []):
+    with physics._scatters("gather", []):
         assert scan.jax.ops.segment_sum is not stock
     assert scan.jax.ops.segment_sum is stock  # put back
 

@@ -217,13 +217,13 @@ def step(model: mjx.Model, data: mjx.Data, solver_loop: str = "exact", mass_ops:
         raise ValueError(f"solver_loop must be one of {SOLVER_LOOPS}, got {solver_loop!r}")
     mass_ops, scatters = resolve_mass_ops(mass_ops), resolve_scatters(scatters)
     calls: list = []
-    tree_calls: list = []
-    with _mass_ops(mass_ops, calls), _scatters(scatters, tree_calls):
+    scatter_calls: list = []
+    with _mass_ops(mass_ops, calls), _scatters(scatters, scatter_calls):
         out = _step(model, data, solver_loop)
     if scatters == "gather":
         hinges = (model.jnt_type == _HINGE).any()
         want = {"segment_sum", "make_m"} | ({"axis_angle_to_quat"} if hinges else set())
-        if missing := want - set(tree_calls):
+        if missing := want - set(scatter_calls):
             raise RuntimeError(
                 f"scatters='gather': MJX's step did not call {sorted(missing)} while tracing (a mujoco-mjx "
                 "other than the pinned one?); use scatters='mjx'"

@@ -253,6 +253,11 @@ def summarize(hlo_path: str, csv_path: str, meta: dict | None = None) -> dict:
         per_scope[scope][0] += t
         per_scope[scope][1] += 1
         kernels += 1
+    if not kernels:
+        raise SystemExit(
+            f"no kernel rows in {csv_path}: did the profiled region start (the run's profiled_region, "
+            "libcudart found)? Rerun ncu without --profile-from-start off to profile every call."
+        )
     total = sum(v[0] for v in per_scope.values())
     table = sorted(((k, v[0], v[1]) for k, v in per_scope.items()), key=lambda x: -x[1])
     steps = (meta or {}).get("steps")

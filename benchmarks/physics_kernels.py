@@ -4,8 +4,9 @@
     ncu --profile-from-start off --metrics gpu__time_duration.sum --csv \\
         python3 benchmarks/physics_kernels.py run --scenario simple --batch 16384 --hlo $OUT/hlo.txt.gz \\
         > $OUT/ncu.csv
-    # anywhere: GPU time and kernel count per routine
+    # anywhere: GPU time and kernel count per routine; the scatters left in a dump (any device's)
     python3 benchmarks/physics_kernels.py summarize $OUT/hlo.txt.gz $OUT/ncu.csv --json $OUT/kernels.json
+    python3 benchmarks/physics_kernels.py scatters $OUT/hlo.txt.gz
 
 Why: ``benchmarks/physics_phases.py`` times prefixes of the step, which says how much each phase adds
 but not which of its routines, nor how much of a phase is kernels launched one after another (every
@@ -39,55 +40,54 @@ import sys
 import time
 from collections import defaultdict
 
-# Routines wrapped in a named scope while the step is traced: (module path, attribute). Nested calls
-# (solve_m inside euler, mul_m inside the contact solve) show as a chain, e.g. "euler>solve_m".
+# Routines wrapped in a named scope while the step is traced: (module, attribute, scope name). Nested
+# calls (solve_m inside euler, mul_m inside the contact solve) show as a chain, e.g. "euler>solve_m".
+# physics.step installs mass_matrix's routines over smooth's/support's while it traces (reading them
+# from mass_matrix then), so those are wrapped at their source too.
 ROUTINES = (
     ("smooth", "kinematics"), ("smooth", "com_pos"), ("smooth", "crb"), ("smooth", "factor_m"),
     ("smooth", "solve_m"), ("smooth", "transmission"), ("smooth", "com_vel"), ("smooth", "rne"),
     ("smooth", "tendon"), ("smooth", "tendon_bias"), ("support", "mul_m"), ("support", "jac"),
     ("passive", "passive"), ("collision_driver", "collision"), ("constraint", "make_constraint"),
     ("sensor", "sensor_pos"), ("sensor", "sensor_vel"), ("sensor", "sensor_acc"),
+    ("mass_matrix", "factor_m"), ("mass_matrix", "solve_m"), ("mass_matrix", "mul_m"),
+    ("contact_solver", "solve", "contact_solve"),
 )  # fmt: skip
 # Scopes MJX names itself (forward.py's named_scope) and ours: kept in the chains too.
-KNOWN = {name for _, name in ROUTINES} | {
+KNOWN = {r[-1] for r in ROUTINES} | {
     "fwd_position", "fwd_velocity", "fwd_actuation", "fwd_acceleration", "solve", "euler", "_advance",
-    "_integrate_pos", "contact_solve",
+    "_integrate_pos",
 }  # fmt: skip
 
 
 @contextlib.contextmanager
 def scoped_routines():
-    """While inside, each routine of ``ROUTINES`` runs inside ``jax.named_scope(<its name>)``.
+    """While inside, each routine of ``ROUTINES`` runs inside ``jax.named_scope(<its scope name>)``.
 
-    Wraps whatever the module holds when entered (so ``physics``'s own swaps, entered first, are the
-    ones wrapped) and puts it back when left."""
+    Wraps whatever the module holds when entered; ``physics.step``'s own swaps, entered while it
+    traces, read the wrapped ``mass_matrix`` and ``contact_solver`` functions."""
     import jax
     from mujoco.mjx._src import collision_driver, constraint, passive, sensor, smooth, support
 
-    from tamarl_jax.envs import mass_matrix
+    from tamarl_jax.envs import contact_solver, mass_matrix, physics
 
     mods = dict(smooth=smooth, support=support, passive=passive, collision_driver=collision_driver,
-                constraint=constraint, sensor=sensor, mass_matrix=mass_matrix)  # fmt: skip
-    # physics.step installs mass_matrix's routines over smooth's/support's while it traces (reading
-    # them from mass_matrix then), so those are wrapped at their source too.
-    routines = ROUTINES + (("mass_matrix", "factor_m"), ("mass_matrix", "solve_m"), ("mass_matrix", "mul_m"))
-    saved = []
-    for mod_name, attr in routines:
-        mod = mods[mod_name]
-        fn = getattr(mod, attr)
+                constraint=constraint, sensor=sensor, mass_matrix=mass_matrix,
+                contact_solver=contact_solver)  # fmt: skip
+    names: dict[str, dict] = defaultdict(dict)
+    for mod_name, attr, *scope in ROUTINES:
+        fn = getattr(mods[mod_name], attr)
 
         @functools.wraps(fn)  # physics.step checks its swaps were called by their __name__
-        def wrapped(*args, _fn=fn, _name=attr, **kwargs):
+        def wrapped(*args, _fn=fn, _name=(scope or [attr])[0], **kwargs):
             with jax.named_scope(_name):
                 return _fn(*args, **kwargs)
 
-        saved.append((mod, attr, fn))
-        setattr(mod, attr, wrapped)
-    try:
+        names[mod_name][attr] = wrapped
+    with contextlib.ExitStack() as stack:
+        for mod_name, attrs in names.items():
+            stack.enter_context(physics._patched(mods[mod_name], **attrs))
         yield
-    finally:
-        for mod, attr, fn in reversed(saved):
-            setattr(mod, attr, fn)
 
 
 def _cudart():
@@ -116,7 +116,8 @@ def run(args) -> dict:
     from env import _commands, best_of
     from mujoco import mjx
 
-    from tamarl_jax.envs import contact_solver, physics, scene
+    from tamarl_jax.envs import physics, scene
+    from tamarl_jax.train.run_dir import write_json_atomic
 
     jax.config.update("jax_enable_compilation_cache", False)
     cfg = scene.make_scene_config(args.scenario, **parse_overrides(args.set))
@@ -124,29 +125,20 @@ def run(args) -> dict:
     mx = mjx.put_model(model)
     ctrl = jnp.asarray(_commands(index, args.batch, args.seed), jnp.float32)
     d0 = jax.jit(jax.vmap(lambda c: mjx.make_data(mx).replace(ctrl=c)))(ctrl)
-    solve = contact_solver.solve
-
-    def named_solve(m, d):
-        with jax.named_scope("contact_solve"):
-            return solve(m, d)
 
     def rollout(d):
         step = lambda y: physics.step(mx, y, cfg.solver_loop, cfg.mass_ops, cfg.scatters)  # noqa: E731
         return jax.lax.scan(lambda c, _: (jax.vmap(step)(c), None), d, None, length=args.steps)[0]
 
-    # physics.step enters its own swaps while tracing; ours wrap the module attributes it calls.
-    contact_solver.solve = named_solve
-    try:
-        with scoped_routines():
-            lowered = jax.jit(rollout).lower(d0)
-    finally:
-        contact_solver.solve = solve
+    with scoped_routines():  # physics.step enters its own swaps while tracing, over these
+        lowered = jax.jit(rollout).lower(d0)
     t0 = time.perf_counter()
     exe = lowered.compile()
     compile_s = time.perf_counter() - t0
     text = exe.as_text()
-    with gzip.open(args.hlo, "wt") as f:
+    with gzip.open(args.hlo + ".tmp", "wt") as f:
         f.write(text)
+    os.replace(args.hlo + ".tmp", args.hlo)
     d = d0
     for _ in range(max(1, -(-args.warm // args.steps))):  # the warm-up steps, by the program itself
         d = exe(d)
@@ -173,8 +165,7 @@ def run(args) -> dict:
                us_per_env_step=wall / (args.steps * args.batch) * 1e6, profiled_region=profiled)  # fmt: skip
     print(f"# {out}", file=sys.stderr, flush=True)  # stdout is ncu's CSV
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=1)
+        write_json_atomic(args.json, out)
     return out
 
 
@@ -276,6 +267,20 @@ def summarize(hlo_path: str, csv_path: str, meta: dict | None = None) -> dict:
     return summary
 
 
+def count_scatters(hlo_path: str) -> dict[str, int]:
+    """{scope chain: scatter instructions} of an optimized HLO dump (top level and inside fusions)."""
+    counts: dict[str, int] = defaultdict(int)
+    with gzip.open(hlo_path, "rt") as f:
+        for line in f:
+            if re.search(r"\bscatter\(", line):
+                op = _OPNAME.search(line)
+                counts[scope_chain(op.group(1)) if op else "(other)"] += 1
+    for k, n in sorted(counts.items(), key=lambda x: -x[1]):
+        print(f"{n:5d}  {k}")
+    print(f"{sum(counts.values()):5d}  in all")
+    return dict(counts)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -294,14 +299,21 @@ def main(argv=None):
     s.add_argument("csv")
     s.add_argument("--meta", default=None, help="the run's --json, for wall time and steps")
     s.add_argument("--json", default=None)
+    c = sub.add_parser(
+        "scatters", help="count the scatter instructions of an HLO dump, per scope (any device)"
+    )
+    c.add_argument("hlo")
     args = ap.parse_args(argv)
     if args.cmd == "run":
         return run(args)
-    meta = json.load(open(args.meta)) if args.meta else None
+    if args.cmd == "scatters":
+        return count_scatters(args.hlo)
+    from tamarl_jax.train.run_dir import write_json_atomic
+
+    meta = json.loads(open(args.meta).read()) if args.meta else None
     out = summarize(args.hlo, args.csv, meta)
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=1)
+        write_json_atomic(args.json, out)
     return out
 
 

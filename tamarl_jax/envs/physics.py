@@ -145,6 +145,16 @@ def _exact_solver(calls: list):
         yield
 
 
+def _counted(fn, calls: list):
+    """``fn``, appending its name to ``calls`` each time it is called (i.e. traced)."""
+
+    def wrapped(*args, **kwargs):
+        calls.append(fn.__name__)
+        return fn(*args, **kwargs)
+
+    return wrapped
+
+
 @contextlib.contextmanager
 def _mass_ops(kind: str, calls: list):
     """While inside (``kind`` "unrolled", or "auto" on a GPU: :func:`resolve_mass_ops`), MJX's sparse M
@@ -153,15 +163,10 @@ def _mass_ops(kind: str, calls: list):
         yield
         return
 
-    def counted(fn):
-        def wrapped(*args):
-            calls.append(fn.__name__)
-            return fn(*args)
-
-        return wrapped
-
-    m_routines = dict(factor_m=counted(mass_matrix.factor_m), solve_m=counted(mass_matrix.solve_m))
-    with _patched(smooth, **m_routines), _patched(support, mul_m=counted(mass_matrix.mul_m)):
+    m_routines = dict(
+        factor_m=_counted(mass_matrix.factor_m, calls), solve_m=_counted(mass_matrix.solve_m, calls)
+    )
+    with _patched(smooth, **m_routines), _patched(support, mul_m=_counted(mass_matrix.mul_m, calls)):
         yield
 
 
@@ -174,17 +179,9 @@ def _scatters(kind: str, calls: list):
         yield
         return
 
-    def counted(fn):
-        def wrapped(*args, **kwargs):
-            calls.append(fn.__name__)
-            return fn(*args, **kwargs)
-
-        return wrapped
-
-    ops = _View(jax.ops, segment_sum=counted(static_scatters.segment_sum))
-    quat = counted(static_scatters.axis_angle_to_quat)
-    math = _View(smooth.math, axis_angle_to_quat=quat)
-    sup = _View(smooth.support, make_m=counted(static_scatters.make_m))
+    ops = _View(jax.ops, segment_sum=_counted(static_scatters.segment_sum, calls))
+    math = _View(smooth.math, axis_angle_to_quat=_counted(static_scatters.axis_angle_to_quat, calls))
+    sup = _View(smooth.support, make_m=_counted(static_scatters.make_m, calls))
     with _patched(_mjx_scan, jax=_View(jax, ops=ops)), _patched(smooth, math=math, support=sup):
         yield
 

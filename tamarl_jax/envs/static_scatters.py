@@ -1,14 +1,15 @@
 """MJX's scatters whose indices are fixed when the model is built, as gathers (``scatters="gather"``).
 
 Why: a scatter ends XLA's fusions on a GPU (it is a kernel of its own), and MJX's step has dozens whose
-indices are static numpy arrays, most of them inside the tree scans that run level after level down or
-up each arm (13 levels for an arm of 12 links), where they also sit on the step's critical path:
+indices are static numpy arrays (82 in the CPU-compiled ``simple`` step, 2 left with these; the command
+is in ``benchmarks/RESULTS.md``, session 28), most of them inside the tree scans that run level after
+level down or up each arm (13 levels for an arm of 12 links), on the step's critical path:
 
 - ``scan.body_tree(..., reverse=True)`` (subtree masses and centres of mass in ``com_pos``, composite
-  inertias in ``crb``, body forces in ``rne``) adds each level's results into their parents with
-  ``jax.ops.segment_sum``, a scatter-add per level. :func:`segment_sum`: for every parent its first
-  child, plus its second where it has one, and so on (as many gathers as the most children any parent
-  has; the world body, parent of every arm's base, has the most).
+  inertias in ``crb``, body forces in ``rne``, the contact Jacobians' body masks) adds each level's
+  results into their parents with ``jax.ops.segment_sum``, a scatter-add per level. :func:`segment_sum`:
+  for every parent its first child, plus its second where it has one, and so on (as many gathers as the
+  most children any parent has; the world body, parent of every arm's base, has the most).
 - ``math.axis_angle_to_quat`` (every hinge, every level of ``kinematics``) builds its quaternion with
   ``jnp.insert``, which lowers to a scatter and a scatter-add. :func:`axis_angle_to_quat` concatenates.
 - ``support.make_m`` (``crb``) adds the armature onto M's diagonal with ``.at[diag].add``.

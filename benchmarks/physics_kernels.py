@@ -90,18 +90,40 @@ def scoped_routines():
         yield
 
 
-def _cudart():
-    """libcudart for cudaProfilerStart/Stop (the one JAX's CUDA wheels bring, else the system's)."""
-    candidates = []
+def _loaded_libs(stem: str) -> list[str]:
+    """Paths of the shared libraries named ``stem*`` that this process has loaded (Linux)."""
+    try:
+        with open("/proc/self/maps") as f:
+            paths = {line.split()[-1] for line in f if stem in line}
+    except OSError:
+        return []
+    return sorted(p for p in paths if os.path.basename(p).startswith(stem))
+
+
+def _profiler():
+    """(start, stop, which) for ncu's ``--profile-from-start off``, or None.
+
+    The CUDA runtime that JAX loaded (read from the process's memory map: JAX's CUDA 13 wheels keep it
+    under ``nvidia/cu13``, CUDA 12's under ``nvidia/cuda_runtime``), whose ``cudaProfilerStart`` binds
+    the device's primary context, JAX's; else the driver's ``cuProfilerStart`` with that context pushed.
+    Either returns 0 when it worked; the caller checks."""
+    candidates = _loaded_libs("libcudart.so")
     for p in sys.path:
-        candidates += glob.glob(os.path.join(p, "nvidia", "cuda_runtime", "lib", "libcudart.so*"))
-    candidates += ["libcudart.so.12", "libcudart.so"]
+        candidates += glob.glob(os.path.join(p, "nvidia", "*", "lib", "libcudart.so*"))
     for c in candidates:
         try:
-            return ctypes.CDLL(c)
+            lib = ctypes.CDLL(c)
         except OSError:
             continue
-    return None
+        return lib.cudaProfilerStart, lib.cudaProfilerStop, c
+    try:
+        cuda = ctypes.CDLL("libcuda.so.1")
+    except OSError:
+        return None
+    ctx = ctypes.c_void_p()
+    if cuda.cuDevicePrimaryCtxRetain(ctypes.byref(ctx), 0) or cuda.cuCtxPushCurrent(ctx):
+        return None
+    return cuda.cuProfilerStart, cuda.cuProfilerStop, "libcuda.so.1"
 
 
 def run(args) -> dict:
@@ -150,19 +172,18 @@ def run(args) -> dict:
         return time.perf_counter() - t
 
     wall = best_of(call, args.repeats, 1.0)
-    lib = _cudart()
-    profiled = bool(lib is not None and jax.default_backend() == "gpu")
-    if profiled:
-        lib.cudaProfilerStart()
+    prof = _profiler() if jax.default_backend() == "gpu" else None
+    started = prof[0]() if prof else None
     call()
-    if profiled:
-        lib.cudaProfilerStop()
+    stopped = prof[1]() if prof else None
+    profiled = bool(prof) and started == 0 and stopped == 0
     dev = jax.devices()[0]
     out = dict(device=f"{dev.platform}:{dev.device_kind}", jax=jax.__version__, scenario=args.scenario,
                batch=args.batch, steps=args.steps, warm=args.warm, solver_loop=cfg.solver_loop,
                mass_ops=physics.resolve_mass_ops(cfg.mass_ops),
                scatters=physics.resolve_scatters(cfg.scatters), compile_s=compile_s, call_s=wall,
-               us_per_env_step=wall / (args.steps * args.batch) * 1e6, profiled_region=profiled)  # fmt: skip
+               us_per_env_step=wall / (args.steps * args.batch) * 1e6, profiled_region=profiled,
+               profiler=prof[2] if prof else None, profiler_rc=[started, stopped])  # fmt: skip
     print(f"# {out}", file=sys.stderr, flush=True)  # stdout is ncu's CSV
     if args.json:
         write_json_atomic(args.json, out)
@@ -247,7 +268,8 @@ def summarize(hlo_path: str, csv_path: str, meta: dict | None = None) -> dict:
     if not kernels:
         raise SystemExit(
             f"no kernel rows in {csv_path}: did the profiled region start (the run's profiled_region, "
-            "libcudart found)? Rerun ncu without --profile-from-start off to profile every call."
+            "profiler, profiler_rc in its JSON)? Rerun ncu without --profile-from-start off to profile "
+            "every call."
         )
     total = sum(v[0] for v in per_scope.values())
     table = sorted(((k, v[0], v[1]) for k, v in per_scope.items()), key=lambda x: -x[1])

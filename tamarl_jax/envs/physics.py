@@ -9,9 +9,11 @@ multiply by M with the same arithmetic written out per environment (:mod:`.mass_
 one H100 at batch 16384: ``simple`` 2.99M physics steps/s against 1.94M for MJX's CG-3 with the
 unrolled loop below, ``complex`` 0.83M against 0.68M, and contact forces at the optimum of MuJoCo's problem
 where CG-3 stopped far from it (``benchmarks/contact_solver_probe.py``; ``benchmarks/RESULTS.md``,
-session 22). ``scatters="gather"`` (``"auto"``: on a GPU) replaces the scatters whose indices are fixed when
-the model is built (the tree scans' children-to-parent sums, the hinge quaternions of ``kinematics``,
-the armature on M's diagonal) by gathers (:mod:`.static_scatters`).
+session 22). ``scatters="gather"`` replaces the scatters whose indices are fixed when the model is built
+(the tree scans' children-to-parent sums, the hinge quaternions of ``kinematics``, the armature on M's
+diagonal) by gathers (:mod:`.static_scatters`): 82 scatters fewer in the compiled ``simple`` step, yet
+6% slower on one H200 (2.84M against 3.02M physics steps/s at batch 16384) and 10% on a CPU, so the
+default keeps MJX's (``"mjx"``; ``benchmarks/RESULTS.md``, sessions 28-29).
 
 ``solver_loop="unrolled"``: MJX's CG/Newton solver (``mujoco.mjx._src.solver.solve``) runs its
 ``iterations`` in a ``lax.while_loop`` that stops on a tolerance. Under ``vmap`` that loop runs until
@@ -172,7 +174,7 @@ def _mass_ops(kind: str, calls: list):
 
 @contextlib.contextmanager
 def _scatters(kind: str, calls: list):
-    """While inside (``kind`` "gather", or "auto" on a GPU: :func:`resolve_scatters`), MJX's static-index
+    """While inside (``kind`` "gather"), MJX's static-index
     scatters are those of :mod:`.static_scatters`: the tree scans' ``segment_sum`` (``scan``), the hinge
     quaternion and ``make_m`` (``smooth``); ``calls`` gets each one's name when it is traced."""
     if resolve_scatters(kind) == "mjx":
@@ -186,13 +188,11 @@ def _scatters(kind: str, calls: list):
         yield
 
 
-def resolve_scatters(kind: str, backend: str | None = None) -> str:
-    """``"auto"`` is ``"gather"`` on a GPU and ``"mjx"`` elsewhere; other values are checked and returned."""
+def resolve_scatters(kind: str) -> str:
+    """``kind``, checked (no ``"auto"``: gathers were slower on both platforms measured)."""
     if kind not in SCATTERS:
         raise ValueError(f"scatters must be one of {SCATTERS}, got {kind!r}")
-    if kind != "auto":
-        return kind
-    return "gather" if (backend or jax.default_backend()) == "gpu" else "mjx"
+    return kind
 
 
 def resolve_mass_ops(kind: str, backend: str | None = None) -> str:

@@ -30,7 +30,7 @@ import numpy as np
 
 SOLVER_LOOPS = ("unrolled", "unrolled_all", "while", "exact")  # how .physics.step runs the constraint solver
 MASS_OPS = ("auto", "mjx", "unrolled")  # MJX's sparse M routines: scatters or straight-line (.mass_matrix)
-SCATTERS = ("auto", "mjx", "gather")  # MJX's static-index scatters, or gathers (.static_scatters)
+SCATTERS = ("mjx", "gather")  # MJX's static-index scatters, or gathers (.static_scatters)
 
 
 @dataclass(frozen=True)
@@ -135,8 +135,9 @@ class SceneConfig:
     # run), "mjx" keeps MJX's scatters, "auto" (default): "unrolled" on a GPU, "mjx" otherwise
     mass_ops: str = "auto"
     # MJX's scatters with indices fixed by the model (tree scans' child-to-parent sums, hinge quaternions,
-    # M's armature): "gather" writes them as gathers (.static_scatters; the same terms), "mjx" (default
-    # until measured on a GPU) keeps MJX's scatters, "auto": "gather" on a GPU, "mjx" otherwise
+    # M's armature): "mjx" (default) keeps MJX's scatters; "gather" writes them as gathers (.static_scatters;
+    # the same terms), measured slower on an H200 (2.84M against 3.02M physics steps/s, simple) and on a
+    # CPU (benchmarks/RESULTS.md, sessions 28-29), kept for the record and for other GPUs
     scatters: str = "mjx"
     jacobian: str = "auto"  # dense | sparse | auto (MJX: sparse when nv >= 60)
     eulerdamp: bool = True  # implicit joint damping in Euler (one more factorization of M per step)

@@ -106,10 +106,12 @@ def test_unknown_solver_loop_is_rejected(simple_model):
         scene.make_scene_config("simple", scatters="unrolled")
 
 
-def test_auto_scatters_gather_on_a_gpu_only():
-    assert physics.resolve_scatters("auto", "gpu") == "gather"
-    assert physics.resolve_scatters("auto", "cpu") == "mjx"
-    assert physics.resolve_scatters("gather", "cpu") == "gather"
+def test_gathered_scatters_are_installed_only_while_inside_and_auto_is_not_an_option():
+    assert physics.resolve_scatters("gather") == "gather" and physics.resolve_scatters("mjx") == "mjx"
+    with pytest.raises(ValueError, match="scatters must be one of"):
+        physics.resolve_scatters("auto")  # measured slower on an H200 and on a CPU: no platform choice
+    with pytest.raises(ValueError, match="scatters must be one of"):
+        scene.make_scene_config("simple", scatters="auto")
     from mujoco.mjx._src import scan
 
     stock = scan.jax.ops.segment_sum

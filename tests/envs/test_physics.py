@@ -30,14 +30,18 @@ def _rollout(mx, idx, cmd, solver_loop):
 
 
 @pytest.fixture(scope="module")
-def simple_model():
-    cfg = scene.make_scene_config("simple")
+def contact_model():
+    # ``tiny``'s two 4-link arms with their contacts against the casing switched on: under random
+    # commands they press on it in most steps (31 of these 40), so the solver has work to do, and the
+    # three rollouts compile in about 47 s on the 2-core VM against 107 s for ``simple``'s 8-link arms
+    # (measured 2026-12-24, jax 0.10.2); the solver code under test does not depend on the arm count.
+    cfg = scene.make_scene_config("tiny", arm_obstacle_contacts=True)
     m, idx = scene.build_model(cfg)
     return cfg, mjx.put_model(m), idx
 
 
-def test_unrolled_solver_equals_mjx_step_while_arms_press_on_the_casing(simple_model):
-    cfg, mx, idx = simple_model
+def test_unrolled_solver_equals_mjx_step_while_arms_press_on_the_casing(contact_model):
+    cfg, mx, idx = contact_model
     assert cfg.iterations == 3  # the CG iterations this test stands for (the scene's default is "exact")
     rng = np.random.default_rng(3)
     cmd = (rng.uniform(-1, 1, (BATCH,) + idx.command_limit.shape) * idx.command_limit).astype(np.float32)
@@ -45,8 +49,8 @@ def test_unrolled_solver_equals_mjx_step_while_arms_press_on_the_casing(simple_m
     assert (depth_while < 0).sum() >= STEPS // 4  # contacts are active: the solver has work to do
     # the same computation. "unrolled": on CPU XLA emits the same arithmetic, so the states are
     # bit-identical; "unrolled_all": the straight-line line search fuses differently, so rounding
-    # differs (measured: 8 of 480 joint positions a few float32 ulps, at most 2.2e-8 rad, apart after
-    # the 40 steps). On a GPU both differ by rounding; benchmarks/solver_loop_probe.py measures how far
+    # differs (measured: 7 of 128 joint positions apart after the 40 steps, at most 1.3e-7 rad; joint
+    # velocities at most 7.4e-6 rad/s). On a GPU both differ by rounding; benchmarks/solver_loop_probe.py measures how far
     # that carries.
     for loop, atol in (("unrolled", 0.0), ("unrolled_all", 1e-6)):
         d_unrolled, depth_unrolled = _rollout(mx, idx, cmd, loop)
@@ -77,8 +81,8 @@ def test_unrolled_scan_matches_mjx_while_loop_scan():
         assert [float(v) for v in got] == [float(v) for v in want], target
 
 
-def test_a_solver_that_no_longer_loops_is_an_error_not_a_silent_fallback(simple_model, monkeypatch):
-    _, mx, _ = simple_model
+def test_a_solver_that_no_longer_loops_is_an_error_not_a_silent_fallback(contact_model, monkeypatch):
+    _, mx, _ = contact_model
     monkeypatch.setattr(
         physics, "_unrolled_solver", lambda n, calls, line_search=False: contextlib.nullcontext()
     )
@@ -90,8 +94,8 @@ def test_a_solver_that_no_longer_loops_is_an_error_not_a_silent_fallback(simple_
     jax.eval_shape(lambda dd: physics.step(mx, dd, "while"), d)  # stock mjx.step is unaffected
 
 
-def test_unknown_solver_loop_is_rejected(simple_model):
-    _, mx, _ = simple_model
+def test_unknown_solver_loop_is_rejected(contact_model):
+    _, mx, _ = contact_model
     with pytest.raises(ValueError, match="solver_loop must be one of"):
         physics.step(mx, mjx.make_data(mx), "scan")
     with pytest.raises(ValueError, match="must be 'unrolled', 'unrolled_all', 'while' or 'exact'"):

@@ -11,8 +11,8 @@ unrolled loop below, ``complex`` 0.83M against 0.68M, and contact forces at the 
 where CG-3 stopped far from it (``benchmarks/contact_solver_probe.py``; ``benchmarks/RESULTS.md``,
 session 22). ``scatters="gather"`` replaces the scatters whose indices are fixed when the model is built
 (the tree scans' children-to-parent sums, the hinge quaternions of ``kinematics``, the armature on M's
-diagonal) by gathers (:mod:`.static_scatters`): 82 scatters fewer in the compiled ``simple`` step, yet
-6% slower on one H200 (2.84M against 3.02M physics steps/s at batch 16384) and 10% on a CPU, so the
+diagonal) by gathers (:mod:`.static_scatters`): 80 of the 82 scatters of the CPU-compiled ``simple`` step
+gone, yet 6% slower on one H200 (2.84M against 3.02M physics steps/s at batch 16384) and 10% on a CPU, so the
 default keeps MJX's (``"mjx"``; ``benchmarks/RESULTS.md``, sessions 28-29).
 
 ``solver_loop="unrolled"``: MJX's CG/Newton solver (``mujoco.mjx._src.solver.solve``) runs its
@@ -174,9 +174,9 @@ def _mass_ops(kind: str, calls: list):
 
 @contextlib.contextmanager
 def _scatters(kind: str, calls: list):
-    """While inside (``kind`` "gather"), MJX's static-index
-    scatters are those of :mod:`.static_scatters`: the tree scans' ``segment_sum`` (``scan``), the hinge
-    quaternion and ``make_m`` (``smooth``); ``calls`` gets each one's name when it is traced."""
+    """While inside (``kind`` "gather"), MJX's static-index scatters are those of :mod:`.static_scatters`:
+    the tree scans' ``segment_sum`` (``scan``), the hinge quaternion and ``make_m`` (``smooth``);
+    ``calls`` gets each one's name when it is traced."""
     if resolve_scatters(kind) == "mjx":
         yield
         return

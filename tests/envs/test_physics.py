@@ -50,8 +50,8 @@ def test_unrolled_solver_equals_mjx_step_while_arms_press_on_the_casing(contact_
     # the same computation. "unrolled": on CPU XLA emits the same arithmetic, so the states are
     # bit-identical; "unrolled_all": the straight-line line search fuses differently, so rounding
     # differs (measured: 7 of 128 joint positions apart after the 40 steps, at most 1.3e-7 rad; joint
-    # velocities at most 7.4e-6 rad/s). On a GPU both differ by rounding; benchmarks/solver_loop_probe.py measures how far
-    # that carries.
+    # velocities at most 7.4e-6 rad/s). On a GPU both differ by rounding; benchmarks/solver_loop_probe.py
+    # measures how far that carries.
     for loop, atol in (("unrolled", 0.0), ("unrolled_all", 1e-6)):
         d_unrolled, depth_unrolled = _rollout(mx, idx, cmd, loop)
         np.testing.assert_allclose(d_unrolled.qpos, d_while.qpos, rtol=0, atol=atol, err_msg=loop)

@@ -39,6 +39,7 @@ import re
 import sys
 import time
 from collections import defaultdict
+from pathlib import Path
 
 # Routines wrapped in a named scope while the step is traced: (module, attribute, scope name). Nested
 # calls (solve_m inside euler, mul_m inside the contact solve) show as a chain, e.g. "euler>solve_m".
@@ -181,7 +182,7 @@ def run(args) -> dict:
     out = dict(device=f"{dev.platform}:{dev.device_kind}", jax=jax.__version__, scenario=args.scenario,
                batch=args.batch, steps=args.steps, warm=args.warm, solver_loop=cfg.solver_loop,
                mass_ops=physics.resolve_mass_ops(cfg.mass_ops),
-               scatters=physics.resolve_scatters(cfg.scatters), compile_s=compile_s, call_s=wall,
+               scatters=cfg.scatters, compile_s=compile_s, call_s=wall,
                us_per_env_step=wall / (args.steps * args.batch) * 1e6, profiled_region=profiled,
                profiler=prof[2] if prof else None, profiler_rc=[started, stopped])  # fmt: skip
     print(f"# {out}", file=sys.stderr, flush=True)  # stdout is ncu's CSV
@@ -332,7 +333,7 @@ def main(argv=None):
         return count_scatters(args.hlo)
     from tamarl_jax.train.run_dir import write_json_atomic
 
-    meta = json.loads(open(args.meta).read()) if args.meta else None
+    meta = json.loads(Path(args.meta).read_text()) if args.meta else None
     out = summarize(args.hlo, args.csv, meta)
     if args.json:
         write_json_atomic(args.json, out)

@@ -32,9 +32,10 @@ def _rollout(mx, idx, cmd, solver_loop):
 @pytest.fixture(scope="module")
 def contact_model():
     # ``tiny``'s two 4-link arms with their contacts against the casing switched on: under random
-    # commands they press on it in most steps (31 of these 40), so the solver has work to do, and the
-    # three rollouts compile in about 47 s on the 2-core VM against 107 s for ``simple``'s 8-link arms
-    # (measured 2026-12-24, jax 0.10.2); the solver code under test does not depend on the arm count.
+    # commands they press on it in most steps (31 of these 40), so the solver has work to do. On the
+    # 2-core VM (2026-12-24, jax 0.10.2) the three rollouts took 47 s alone, and the test 84 s in a full
+    # suite run against 107 s with ``simple``'s 8-link arms; the solver code under test does not depend
+    # on the arm count.
     cfg = scene.make_scene_config("tiny", arm_obstacle_contacts=True)
     m, idx = scene.build_model(cfg)
     return cfg, mjx.put_model(m), idx

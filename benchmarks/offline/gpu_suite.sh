@@ -25,8 +25,11 @@ export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jaxcache}
 stage() {  # stage NAME LIMIT_S CMD...
   local name=$1 limit=$2; shift 2
   echo "=== $name (limit ${limit}s) start at $(el)s: $*" | tee -a "$LOG"
-  timeout -k 5 "$limit" "$@" > >(grep -v "Failed to import" | tee -a "$LOG") 2>&1
-  echo "=== $name rc=$? end at $(el)s" | tee -a "$LOG"
+  # a pipeline, not a process substitution: bash waits for the filter, so a stage's last lines are
+  # in the log before the stage (or the call) ends
+  timeout -k 5 "$limit" "$@" 2>&1 | grep --line-buffered -v "Failed to import" | tee -a "$LOG"
+  local rc=${PIPESTATUS[0]}
+  echo "=== $name rc=$rc end at $(el)s" | tee -a "$LOG"
 }
 B=benchmarks
 run_stage() { local s=$1; case $s in

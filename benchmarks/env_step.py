@@ -51,11 +51,7 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures
-import datetime
-import importlib.metadata
 import json
-import os
-import platform
 import sys
 import time
 
@@ -65,10 +61,9 @@ import tamarl_jax  # noqa: F401  (sets the XLA CPU flag; must come before jax)
 # isort: on
 import jax
 import jax.numpy as jnp
-import mujoco
-import numpy as np
 from _cli import parse_overrides
 from env import OtherCPU, _cpu_name, _loadavg
+from env import header as env_header
 from jax import lax
 
 from tamarl_jax.envs import make_env, physics, scene
@@ -318,29 +313,8 @@ def _row_line(r: dict) -> str:
 
 
 def header(args, device: str) -> dict:
-    v = importlib.metadata.version
-    return dict(
-        device=device,
-        devices=jax.device_count(),
-        host=platform.node(),
-        cpu_count=os.cpu_count(),
-        python=platform.python_version(),
-        jax=jax.__version__,
-        jaxlib=v("jaxlib"),
-        mujoco=mujoco.__version__,
-        mujoco_mjx=v("mujoco-mjx"),
-        numpy=np.__version__,
-        xla_flags=os.environ.get("XLA_FLAGS", ""),
-        date=datetime.datetime.now().isoformat(timespec="seconds"),
-        steps=args.steps,
-        repeats=args.repeats,
-        min_time_s=args.min_time,
-        compilation_cache=bool(args.cache),
-        compile_workers=args.compile_workers,
-        overrides=args.overrides,
-        full_hooks=FULL_HOOKS,
-        loadavg_start=_loadavg(),
-    )
+    """env.py's run header (versions, host, settings) and the hooks of the ``full`` variant."""
+    return env_header(args, device) | dict(full_hooks=FULL_HOOKS)
 
 
 def main(argv=None) -> dict:

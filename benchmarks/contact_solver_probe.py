@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 
 # isort: off
 import tamarl_jax  # noqa: F401  (sets the XLA CPU flag; must come before jax)
@@ -30,6 +29,7 @@ from mujoco.mjx._src import forward as mjx_forward
 from mujoco.mjx._src import solver as mjx_solver
 
 from tamarl_jax.envs import contact_solver, physics, scene
+from tamarl_jax.train.run_dir import write_json_atomic
 
 
 def brute_force_lcp(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -58,6 +58,10 @@ def probe(name: str, batch: int, warm: int, every: int, max_passes: int, seed: i
     cfg = scene.make_scene_config(name)
     model, idx = scene.build_model(cfg)
     mx = mjx.put_model(model)
+    if mjx.make_data(mx)._impl.efc_J.shape[0] == 0:
+        raise SystemExit(
+            f"scenario {name!r} has no constraint rows (no contacts, no limits): nothing to probe"
+        )
     rng = np.random.default_rng(seed)
     cmd = rng.uniform(-1, 1, (batch,) + idx.command_limit.shape) * idx.command_limit
     cmd[..., ::2] = np.abs(cmd[..., ::2])  # positive x-bends curl toward the casing
@@ -129,9 +133,8 @@ def main(argv=None):
                   f"{r['active_contacts']:>6} {r['force_err']:>15.2e} {r['qacc_err_exact']:>14.2e} "
                   f"{r['qacc_err_cg3']:>13.2e}", flush=True)  # fmt: skip
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(dict(device=f"{dev.platform}:{dev.device_kind}", args=vars(args), rows=rows), f,
-                      indent=1)  # fmt: skip
+        out = dict(device=f"{dev.platform}:{dev.device_kind}", args=vars(args), rows=rows)
+        write_json_atomic(args.json, out, indent=1)
     return rows
 
 

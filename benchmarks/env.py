@@ -37,7 +37,6 @@ import argparse
 import concurrent.futures
 import datetime
 import importlib.metadata
-import json
 import os
 import platform
 import sys
@@ -55,6 +54,7 @@ from _cli import parse_overrides
 from mujoco import mjx, rollout
 
 from tamarl_jax.envs import physics, scene
+from tamarl_jax.train.run_dir import write_json_atomic
 
 COLUMNS = (
     ("scenario", 8), ("options", 24), ("contacts", 8), ("batch", 6), ("engine", 9), ("compile s", 9),
@@ -366,8 +366,7 @@ def main(argv=None) -> dict:
     print(f"# load average at the end {meta['loadavg_end']} (1, 5, 15 min; {meta['cpu_count']} cores)")
     out = dict(meta=meta, rows=rows)
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=1)
+        write_json_atomic(args.json, out, indent=1)
     return out
 
 

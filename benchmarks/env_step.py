@@ -51,7 +51,6 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures
-import json
 import sys
 import time
 
@@ -68,6 +67,7 @@ from jax import lax
 
 from tamarl_jax.envs import make_env, physics, scene
 from tamarl_jax.topology import topology_features
+from tamarl_jax.train.run_dir import write_json_atomic
 
 VARIANTS = ("full", "monitor", "safety_off", "physics", "topology")
 ENV_VARIANTS = {"full": "active", "monitor": "monitor", "safety_off": "off"}  # variant -> safety mode
@@ -387,8 +387,7 @@ def main(argv=None) -> dict:
     print(f"# load average at the end {meta['loadavg_end']} (1, 5, 15 min; {meta['cpu_count']} cores)")
     out = dict(meta=meta, rows=rows)
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=1)
+        write_json_atomic(args.json, out, indent=1)
     return out
 
 

@@ -31,7 +31,6 @@ fuses differently inside the whole step, so the shares need not add up to 1 - ph
 from __future__ import annotations
 
 import argparse
-import json
 import time
 
 # isort: off
@@ -48,6 +47,7 @@ from mujoco import mjx
 from tamarl_jax.envs import make_env, scene
 from tamarl_jax.envs.safety import safety_filter
 from tamarl_jax.topology import append_reduced, braid_letters, topology_features
+from tamarl_jax.train.run_dir import write_json_atomic
 
 PARTS = ("step", "physics", "safety", "kinematics", "topology", "observe", "auto_reset", "braid")
 
@@ -184,8 +184,7 @@ def main(argv=None) -> list[dict]:
         print(f"{part:>11} {compile_s:>9.1f} {ms:>9.3f} {sh:>6}", flush=True)
         del exe, out
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(rows, f, indent=1)
+        write_json_atomic(args.json, rows, indent=1)
     return rows
 
 

@@ -12,7 +12,6 @@ plus ``writhe`` separately (what one writes first). Prints a table; ``--json`` w
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
@@ -27,6 +26,7 @@ import numpy as np  # noqa: E402
 
 import tamarl_jax  # noqa: E402,F401  (XLA flags before jax starts)
 from tamarl_jax.topology import gauss_linking, topology_features, writhe  # noqa: E402
+from tamarl_jax.train.run_dir import write_json_atomic  # noqa: E402
 
 
 def random_centerlines(key, batch: int, n_arms: int, n_seg: int, dtype) -> jax.Array:
@@ -263,8 +263,7 @@ def main(argv=None) -> list[dict]:
                                          ms_per_call=run * 1e3, device=device))  # fmt: skip
                         print(f"{name:>15} {n:>3} {s:>3} {b:>6} {comp:>9.2f} {run * 1e3:>9.3f}", flush=True)
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(rows, f, indent=1)
+        write_json_atomic(args.json, rows, indent=1)
     return rows
 
 

@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import dataclasses
-import json
 import time
 
 # isort: off
@@ -31,6 +30,7 @@ import tamarl_jax  # noqa: F401  (sets the XLA CPU flag; must come before jax)
 import jax
 
 from tamarl_jax.train import config as tc
+from tamarl_jax.train.run_dir import write_json_atomic
 from tamarl_jax.train.trainer import Compiled, seed_keys
 
 
@@ -136,8 +136,7 @@ def main(argv=None) -> list[dict]:
                     comp = f"{r['parallel_compile_s']:>10.1f} (both at once)"
                 print(f"{algo:>9} {scenario:>8} {b:>6} {rates} {comp}", flush=True)
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(rows, f, indent=1)
+        write_json_atomic(args.json, rows, indent=1)
     return rows
 
 

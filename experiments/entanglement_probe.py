@@ -17,7 +17,6 @@ come closer than random bending does.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -33,6 +32,7 @@ import tamarl_jax  # noqa: E402,F401  (XLA flags before jax starts)
 from tamarl_jax.envs import make_env  # noqa: E402
 from tamarl_jax.topology.braids import word_length  # noqa: E402
 from tamarl_jax.train.config import parse_literal  # noqa: E402
+from tamarl_jax.train.run_dir import write_json_atomic  # noqa: E402
 
 QUANTILES = (0.5, 0.9, 0.99, 0.999, 1.0)
 
@@ -91,8 +91,7 @@ def main(argv=None) -> dict:
     result = dict(scenario=args.scenario, batch=args.batch, steps=args.steps, seed=args.seed, device=device,
                   overrides=overrides, criteria=rows, entangled=float(np.mean(ent)))  # fmt: skip
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(result, f, indent=1)
+        write_json_atomic(args.json, result, indent=1)
     return result
 
 

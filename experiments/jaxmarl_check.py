@@ -67,6 +67,8 @@ import tamarl_jax  # noqa: F401  (the XLA CPU flag, before jax)
 import jax
 import numpy as np
 
+from tamarl_jax.train.run_dir import write_json_atomic
+
 ROOT = Path(__file__).resolve().parents[1]
 ENV_NAME = "MPE_simple_spread_v3"
 NUM_ENVS, ROLLOUT_STEPS = 16, 128  # the baseline config's NUM_ENVS and NUM_STEPS
@@ -317,7 +319,7 @@ def main(argv=None) -> dict:
     print(table(result))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=1))
+        write_json_atomic(args.json, result, indent=1)
         print(f"wrote {args.json}")
     return result
 

@@ -58,10 +58,8 @@ def probe(name: str, batch: int, warm: int, every: int, max_passes: int, seed: i
     cfg = scene.make_scene_config(name)
     model, idx = scene.build_model(cfg)
     mx = mjx.put_model(model)
-    if mjx.make_data(mx)._impl.efc_J.shape[0] == 0:
-        raise SystemExit(
-            f"scenario {name!r} has no constraint rows (no contacts, no limits): nothing to probe"
-        )
+    if mjx.make_data(mx)._impl.nefc == 0:  # the rows contact_solver.check_model counts
+        raise SystemExit(f"scenario {name!r} has no contact rows (arm-obstacle contacts off)")
     rng = np.random.default_rng(seed)
     cmd = rng.uniform(-1, 1, (batch,) + idx.command_limit.shape) * idx.command_limit
     cmd[..., ::2] = np.abs(cmd[..., ::2])  # positive x-bends curl toward the casing

@@ -258,6 +258,15 @@ def _row_line(r: dict) -> str:
     return " ".join(f"{str(x):>{w}}" for x, (_, w) in zip(vals, COLUMNS, strict=True))
 
 
+def save_rows(args, meta: dict, rows: list[dict], complete: bool = False) -> dict:
+    """``{meta, rows, complete}``, written to ``--json`` (atomically) after every case and at the end,
+    so that a run stopped by a time limit keeps its finished cases (``complete`` false)."""
+    out = dict(meta=meta, rows=rows, complete=complete)
+    if args.json:
+        write_json_atomic(args.json, out, indent=1)
+    return out
+
+
 def main(argv=None) -> dict:
     gpu = jax.default_backend() != "cpu"
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -358,16 +367,14 @@ def main(argv=None) -> dict:
             if eng in pair:
                 rows.append(pair[eng])
                 print(_row_line(pair[eng]), flush=True)
+        save_rows(args, meta, rows)
     bad = [f"{r['scenario']}/{r['options']}/{r['contacts']}/{r['batch']}/{r['engine']}" for r in rows
            if not r["finite"]]  # fmt: skip
     if bad:
         print(f"# WARNING: non-finite state in {bad}", flush=True)
     meta["loadavg_end"] = _loadavg()
     print(f"# load average at the end {meta['loadavg_end']} (1, 5, 15 min; {meta['cpu_count']} cores)")
-    out = dict(meta=meta, rows=rows)
-    if args.json:
-        write_json_atomic(args.json, out, indent=1)
-    return out
+    return save_rows(args, meta, rows, complete=True)
 
 
 if __name__ == "__main__":

@@ -61,13 +61,12 @@ import tamarl_jax  # noqa: F401  (sets the XLA CPU flag; must come before jax)
 import jax
 import jax.numpy as jnp
 from _cli import parse_overrides
-from env import OtherCPU, _cpu_name, _loadavg
+from env import OtherCPU, _cpu_name, _loadavg, save_rows
 from env import header as env_header
 from jax import lax
 
 from tamarl_jax.envs import make_env, physics, scene
 from tamarl_jax.topology import topology_features
-from tamarl_jax.train.run_dir import write_json_atomic
 
 VARIANTS = ("full", "monitor", "safety_off", "physics", "topology")
 ENV_VARIANTS = {"full": "active", "monitor": "monitor", "safety_off": "off"}  # variant -> safety mode
@@ -370,6 +369,7 @@ def main(argv=None) -> dict:
         print(f"# compiled in {time.perf_counter() - t_all:.0f} s wall", file=sys.stderr, flush=True)
         for name, b, envs, progs in cases:
             rows += bench_case(name, b, envs, progs, args, device)
+            save_rows(args, meta, rows)
     else:  # one case at a time: compile s is then each program's own, without contention
         for name in args.scenarios:
             envs = build_envs(name, args.variants, args.overrides)
@@ -378,6 +378,7 @@ def main(argv=None) -> dict:
                 for p, _ in progs:
                     p.compile()
                 rows += bench_case(name, b, envs, progs, args, device)
+                save_rows(args, meta, rows)
             _RESETS.clear()
             del envs
     bad = [f"{r['scenario']}/{r['batch']}/{r['variant']}" for r in rows if not r["finite"]]
@@ -385,10 +386,7 @@ def main(argv=None) -> dict:
         print(f"# WARNING: non-finite state in {bad}", flush=True)
     meta["loadavg_end"] = _loadavg()
     print(f"# load average at the end {meta['loadavg_end']} (1, 5, 15 min; {meta['cpu_count']} cores)")
-    out = dict(meta=meta, rows=rows)
-    if args.json:
-        write_json_atomic(args.json, out, indent=1)
-    return out
+    return save_rows(args, meta, rows, complete=True)
 
 
 if __name__ == "__main__":

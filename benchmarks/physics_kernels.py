@@ -1,11 +1,16 @@
 """Which MJX routines do one physics step's GPU kernels belong to, and what does each cost? (not a test)
 
-    # on the GPU: the optimized HLO of jit(scan(vmap(physics.step))) and one profiled call under ncu
-    ncu --profile-from-start off --metrics gpu__time_duration.sum --csv \\
+    # on the GPU: the wall time without ncu, then the optimized HLO of jit(scan(vmap(physics.step)))
+    # and one profiled call under ncu (application-only: ncu's default also follows the compiler's
+    # child processes and segfaulted; boost clock, as the timed runs)
+    python3 benchmarks/physics_kernels.py run --scenario simple --hlo $OUT/hlo0.txt.gz --json $OUT/plain.json
+    ncu --target-processes application-only --apply-rules no --clock-control none \\
+        --profile-from-start off --metrics gpu__time_duration.sum --csv \\
         python3 benchmarks/physics_kernels.py run --scenario simple --batch 16384 --hlo $OUT/hlo.txt.gz \\
-        > $OUT/ncu.csv
+        --json $OUT/ncu.json > $OUT/ncu.csv
     # anywhere: GPU time and kernel count per routine; the scatters left in a dump (any device's)
-    python3 benchmarks/physics_kernels.py summarize $OUT/hlo.txt.gz $OUT/ncu.csv --json $OUT/kernels.json
+    python3 benchmarks/physics_kernels.py summarize $OUT/hlo.txt.gz $OUT/ncu.csv --meta $OUT/ncu.json \\
+        --wall $OUT/plain.json --json $OUT/kernels.json
     python3 benchmarks/physics_kernels.py scatters $OUT/hlo.txt.gz
 
 Why: ``benchmarks/physics_phases.py`` times prefixes of the step, which says how much each phase adds
@@ -14,8 +19,9 @@ level of MJX's tree scans is its own small kernel). Here each MJX routine of the
 com_pos, crb, factor_m, collision, make_constraint, com_vel, passive, rne, solve_m, the contact solve,
 euler, ...) is wrapped in a ``jax.named_scope`` while the step is traced, so the optimized HLO's
 ``op_name`` of every fusion names the routines it came from; ncu measures each kernel's GPU time; the
-summary joins the two by kernel name. ``run`` also times the same call without the profiler: wall time
-minus the kernels' summed time is what launches and gaps between kernels cost.
+summary joins the two by kernel name. ``run`` also times the call: wall time minus the kernels' summed
+time is what launches and gaps between kernels cost, from a run without ncu (``--wall``): under ncu
+every launch is slower even outside the profiled region.
 
 Only the call between ``cudaProfilerStart`` and ``cudaProfilerStop`` is profiled (ncu's
 ``--profile-from-start off``), on the state reached after ``--warm`` physics steps of random section
@@ -38,7 +44,7 @@ import os
 import re
 import sys
 import time
-from collections import defaultdict
+from collections import Counter, defaultdict
 from pathlib import Path
 
 # Routines wrapped in a named scope while the step is traced: (module, attribute, scope name). Nested
@@ -232,7 +238,9 @@ def hlo_scopes(text: str) -> dict[str, str]:
     out = {}
     for name, (called, own) in instr.items():
         chains = [c for c in comp_chains.get(called, []) if c != "(other)"] if called else []
-        out[name] = max(set(chains), key=chains.count) if chains else own
+        # ties go to the chain met first (max over a set would break them by string hash, which
+        # changes from run to run)
+        out[name] = Counter(chains).most_common(1)[0][0] if chains else own
     return out
 
 
@@ -243,7 +251,7 @@ def _kernel_key(name: str) -> str:
     return re.sub(r"[.\-]", "_", name)
 
 
-def summarize(hlo_path: str, csv_path: str, meta: dict | None = None) -> dict:
+def summarize(hlo_path: str, csv_path: str, meta: dict | None = None, wall: dict | None = None) -> dict:
     with gzip.open(hlo_path, "rt") as f:
         scopes = {_kernel_key(k): v for k, v in hlo_scopes(f.read()).items()}
     with open(csv_path) as f:
@@ -281,11 +289,17 @@ def summarize(hlo_path: str, csv_path: str, meta: dict | None = None) -> dict:
     scopes = [dict(scope=k, gpu_us=t, kernels=n) for k, t, n in table]
     summary = dict(kernels=kernels, gpu_us=total, scopes=scopes, library_kernels=dict(unmatched))
     if meta:
-        wall_us = meta["call_s"] * 1e6
-        summary.update(meta=meta, wall_us=wall_us, gap_share=1 - total / wall_us)
+        # The wall time of a run without ncu when there is one: ncu's injection slows every launch even
+        # outside the profiled region (session 31: 90 ms per 2-step call under ncu), so the profiled
+        # run's own call_s overstates what launches and gaps cost.
+        src = wall or meta
+        wall_us = src["call_s"] * 1e6
+        which = "without ncu" if wall else "under ncu (launches slowed by its injection)"
+        summary.update(meta=meta, wall=wall, wall_us=wall_us, wall_source=which)
+        summary["gap_share"] = 1 - total / wall_us
         print(
             f"# {kernels} kernels, {total:,.0f} us of GPU time in one call against {wall_us:,.0f} us of "
-            f"wall time unprofiled: launches and gaps {100 * (1 - total / wall_us):.0f}% of the call"
+            f"wall time {which}: launches and gaps {100 * (1 - total / wall_us):.0f}% of the call"
         )
     return summary
 
@@ -320,7 +334,8 @@ def main(argv=None):
     s = sub.add_parser("summarize", help="join the HLO's scopes with ncu's kernel times")
     s.add_argument("hlo")
     s.add_argument("csv")
-    s.add_argument("--meta", default=None, help="the run's --json, for wall time and steps")
+    s.add_argument("--meta", default=None, help="the profiled run's --json, for steps (and wall time)")
+    s.add_argument("--wall", default=None, help="the --json of the same run without ncu, for wall time")
     s.add_argument("--json", default=None)
     c = sub.add_parser(
         "scatters", help="count the scatter instructions of an HLO dump, per scope (any device)"
@@ -334,7 +349,8 @@ def main(argv=None):
     from tamarl_jax.train.run_dir import write_json_atomic
 
     meta = json.loads(Path(args.meta).read_text()) if args.meta else None
-    out = summarize(args.hlo, args.csv, meta)
+    wall = json.loads(Path(args.wall).read_text()) if args.wall else None
+    out = summarize(args.hlo, args.csv, meta, wall)
     if args.json:
         write_json_atomic(args.json, out)
     return out

@@ -65,11 +65,18 @@ phases) stage phases "${T_PHASES:-240}" bash -c "cd $B && python3 physics_phases
 physkernels) k=${PK_S:-simple}  # GPU time and kernel count per MJX routine of one physics step
        # (the program's stderr and ncu's return code kept apart from the CSV: session 29's two runs ended
        # with neither kernel rows nor a traceback in the log)
-       stage physkernels "${T_PK:-240}" bash -c "ncu --profile-from-start off --metrics gpu__time_duration.sum --csv \
+       # ncu: only the application (the default, all processes, also injects into the compiler's child
+       # processes and segfaulted, session 31), no rules, kernels at the boost clock as in the timed run;
+       # the wall time comes from the same run without ncu first
+       stage physkernels "${T_PK:-240}" bash -c "python3 $B/physics_kernels.py run --scenario $k --batch ${ENV_B:-16384} \
+       ${PK_ARGS:-} --hlo $OUT/hlo_${k}_plain.txt.gz --json $OUT/pk_${k}_plain.json; \
+       ncu --target-processes application-only --apply-rules no --clock-control none --profile-from-start off \
+       --metrics gpu__time_duration.sum --csv \
        python3 $B/physics_kernels.py run --scenario $k --batch ${ENV_B:-16384} ${PK_ARGS:-} --hlo $OUT/hlo_$k.txt.gz \
        --json $OUT/pk_$k.json > $OUT/ncu_phys_$k.csv 2> $OUT/pk_${k}_stderr.txt; echo ncu rc=\$?; \
        tail -n 30 $OUT/pk_${k}_stderr.txt; tail -n 5 $OUT/ncu_phys_$k.csv; python3 $B/physics_kernels.py summarize \
-       $OUT/hlo_$k.txt.gz $OUT/ncu_phys_$k.csv --meta $OUT/pk_$k.json --json $OUT/physkernels_$k.json" ;;
+       $OUT/hlo_$k.txt.gz $OUT/ncu_phys_$k.csv --meta $OUT/pk_$k.json --wall $OUT/pk_${k}_plain.json \
+       --json $OUT/physkernels_$k.json" ;;
 solverloop) stage solverloop "${T_SL:-200}" python3 $B/solver_loop_probe.py --scenario ${SL_S:-simple} \
        --batch ${ENV_B:-16384} --variants ${SL_V:-while unrolled unrolled_all perturbed} --json "$OUT/solver_loop_${SL_S:-simple}.json" ;;
 sweep) for kv in ${SWEEP_SETS:-jacobian=dense eulerdamp=false iterations=1}; do  # one physics option at a time

@@ -288,7 +288,7 @@ def summarize(hlo_path: str, csv_path: str, meta: dict | None = None, wall: dict
         print(f"{k:>44} {t:10.1f} {100 * t / total:5.1f}% {n:8d}" + (f" {n / steps:12.1f}" if steps else ""))
     scopes = [dict(scope=k, gpu_us=t, kernels=n) for k, t, n in table]
     summary = dict(kernels=kernels, gpu_us=total, scopes=scopes, library_kernels=dict(unmatched))
-    if meta:
+    if meta or wall:
         # The wall time of a run without ncu when there is one: ncu's injection slows every launch even
         # outside the profiled region (session 31: 90 ms per 2-step call under ncu), so the profiled
         # run's own call_s overstates what launches and gaps cost.

@@ -14,6 +14,15 @@ is slower (6.4k against 7.2k, ``simple`` at batch 128) and compiles about twice 
 one entry within a level may differ (a scatter-add's order is unspecified), so results agree to float
 rounding (``tests/envs/test_contact_solver.py`` checks them against MJX's and against float64).
 
+``barrier=True`` (``mass_ops="unrolled_barrier"``) puts an ``optimization_barrier`` between a routine's
+per-tree results and their reassembly into MJX's order. Why: the kernel profile of ``simple`` on one
+H200 (``benchmarks/RESULTS.md``, session 31) found fwd_acceleration's whole solve fused into one loop
+fusion whose output is the reassembled [B, nv] array, 617 us of a 5.4 ms step. A loop fusion computes
+each output element in its own thread, so every DoF's thread recomputes the chain of levels that it
+depends on, shared with the other DoFs of its tree. Behind the barrier, the fused outputs are the per-tree
+columns, whose elements are one (environment, tree) each, and one thread can compute a whole tree.
+That is the hypothesis; it is not measured yet. The arithmetic is the same.
+
 Dense models (``nv < 60`` by default, or ``jacobian=dense``) keep MJX's Cholesky: there is nothing to
 unroll. ``tamarl_jax.envs.physics.step`` installs these while it traces a step.
 """
@@ -159,7 +168,12 @@ def _mul_local(plan: dict, mm: list, vec: list) -> list:
     return out
 
 
-def factor_m(m, d):
+def _barrier(per_group: list, on: bool) -> list:
+    """The per-tree columns materialised before reassembly when ``on`` (module doc: ``barrier``)."""
+    return jax.lax.optimization_barrier(per_group) if on else per_group
+
+
+def factor_m(m, d, barrier: bool = False):
     """``smooth.factor_m`` for sparse models: qLD and qLDiagInv, straight-line (module doc)."""
     if not support.is_sparse(m):
         return _mjx["factor_m"](m, d)
@@ -169,27 +183,28 @@ def factor_m(m, d):
         q, diag = _factor_local(g.plan, _cols(d._impl.M, g.adr))
         qs.append(q)
         diags.append(diag)
+    qs, diags = _barrier([qs, diags], barrier)
     qld, diag = _assemble(qs, inv_adr), _assemble(diags, inv_dof)
     return d.tree_replace({"_impl.qLD": qld, "_impl.qLDiagInv": 1.0 / diag})
 
 
-def solve_m(m, d, x: jax.Array) -> jax.Array:
+def solve_m(m, d, x: jax.Array, barrier: bool = False) -> jax.Array:
     """``smooth.solve_m`` for sparse models: inv(L'DL) x, straight-line (module doc)."""
     if not support.is_sparse(m):
         return _mjx["solve_m"](m, d, x)
     grps, inv_dof, _ = groups(m)
     out = [_solve_local(g.plan, _cols(d._impl.qLD, g.adr), _cols(d._impl.qLDiagInv, g.dof), _cols(x, g.dof))
            for g in grps]  # fmt: skip
-    return _assemble(out, inv_dof)
+    return _assemble(_barrier(out, barrier), inv_dof)
 
 
-def mul_m(m, d, vec: jax.Array) -> jax.Array:
+def mul_m(m, d, vec: jax.Array, barrier: bool = False) -> jax.Array:
     """``support.mul_m`` for sparse models: M vec, straight-line (module doc)."""
     if not support.is_sparse(m):
         return _mjx["mul_m"](m, d, vec)
     grps, inv_dof, _ = groups(m)
     out = [_mul_local(g.plan, _cols(d._impl.M, g.adr), _cols(vec, g.dof)) for g in grps]
-    return _assemble(out, inv_dof)
+    return _assemble(_barrier(out, barrier), inv_dof)
 
 
 __all__ = ["factor_m", "groups", "mul_m", "solve_m"]

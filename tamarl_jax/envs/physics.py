@@ -44,6 +44,7 @@ complex.
 from __future__ import annotations
 
 import contextlib
+import functools
 import threading
 
 import jax
@@ -159,16 +160,24 @@ def _counted(fn, calls: list):
 
 @contextlib.contextmanager
 def _mass_ops(kind: str, calls: list):
-    """While inside (``kind`` "unrolled", or "auto" on a GPU: :func:`resolve_mass_ops`), MJX's sparse M
-    routines are those of :mod:`.mass_matrix`; ``calls`` gets each one's name when it is traced."""
-    if resolve_mass_ops(kind) == "mjx":
+    """While inside (``kind`` "unrolled" or "unrolled_barrier", or "auto" on a GPU:
+    :func:`resolve_mass_ops`), MJX's sparse M routines are those of :mod:`.mass_matrix`; ``calls`` gets
+    each one's name when it is traced."""
+    kind = resolve_mass_ops(kind)
+    if kind == "mjx":
         yield
         return
 
-    m_routines = dict(
-        factor_m=_counted(mass_matrix.factor_m, calls), solve_m=_counted(mass_matrix.solve_m, calls)
-    )
-    with _patched(smooth, **m_routines), _patched(support, mul_m=_counted(mass_matrix.mul_m, calls)):
+    barrier = kind == "unrolled_barrier"
+
+    def routine(name: str):
+        fn = getattr(mass_matrix, name)
+        return _counted(functools.wraps(fn)(functools.partial(fn, barrier=barrier)), calls)
+
+    with (
+        _patched(smooth, factor_m=routine("factor_m"), solve_m=routine("solve_m")),
+        _patched(support, mul_m=routine("mul_m")),
+    ):
         yield
 
 
@@ -225,10 +234,10 @@ def step(model: mjx.Model, data: mjx.Data, solver_loop: str = "exact", mass_ops:
                 f"scatters='gather': MJX's step did not call {sorted(missing)} while tracing (a mujoco-mjx "
                 "other than the pinned one?); use scatters='mjx'"
             )
-    if mass_ops == "unrolled" and support.is_sparse(model) and "factor_m" not in calls:
+    if mass_ops.startswith("unrolled") and support.is_sparse(model) and "factor_m" not in calls:
         raise RuntimeError(
-            "mass_ops='unrolled': MJX's step did not call smooth.factor_m while tracing (a mujoco-mjx other "
-            "than the pinned one?); use mass_ops='mjx'"
+            f"mass_ops={mass_ops!r}: MJX's step did not call smooth.factor_m while tracing (a mujoco-mjx "
+            "other than the pinned one?); use mass_ops='mjx'"
         )
     return out
 

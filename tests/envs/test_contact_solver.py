@@ -131,10 +131,20 @@ def test_straight_line_mass_matrix_routines_equal_mjx_and_float64(pressing_state
 
     def both(y, v):
         ref, ours = smooth.factor_m(mx, y), mass_matrix.factor_m(mx, y)
+        fenced = mass_matrix.factor_m(mx, y, barrier=True)  # mass_ops="unrolled_barrier"
         return (ref._impl.qLD, ours._impl.qLD, smooth.solve_m(mx, ref, v), mass_matrix.solve_m(mx, ours, v),
-                support.mul_m(mx, y, v), mass_matrix.mul_m(mx, y, v), support.full_m(mx, y))  # fmt: skip
+                support.mul_m(mx, y, v), mass_matrix.mul_m(mx, y, v), support.full_m(mx, y),
+                (fenced._impl.qLD, fenced._impl.qLDiagInv, mass_matrix.solve_m(mx, fenced, v, barrier=True),
+                 mass_matrix.mul_m(mx, y, v, barrier=True), ours._impl.qLDiagInv))  # fmt: skip
 
-    q_ref, q, s_ref, s, p_ref, p, full = (np.asarray(t) for t in jax.jit(jax.vmap(both))(d, x))
+    q_ref, q, s_ref, s, p_ref, p, full, fenced = jax.jit(jax.vmap(both))(d, x)
+    q_ref, q, s_ref, s, p_ref, p, full = (np.asarray(t) for t in (q_ref, q, s_ref, s, p_ref, p, full))
+    # the barrier changes where XLA may fuse, not the arithmetic: the same values to float rounding
+    q_b, dinv_b, s_b, p_b, dinv = (np.asarray(t) for t in fenced)
+    np.testing.assert_allclose(q_b, q, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(dinv_b, dinv, rtol=1e-6, atol=0)
+    np.testing.assert_allclose(s_b, s, rtol=1e-6, atol=1e-6 * np.abs(s).max())
+    np.testing.assert_allclose(p_b, p, rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(q, q_ref, rtol=1e-6, atol=1e-7)
     np.testing.assert_allclose(p, p_ref, rtol=1e-6, atol=1e-6)
     sc = np.abs(s_ref).max()
@@ -149,10 +159,17 @@ def test_straight_line_mass_matrix_routines_equal_mjx_and_float64(pressing_state
 def test_unrolled_mass_ops_are_traced_or_the_step_fails(pressing_states, monkeypatch):
     mx, _ = pressing_states
     d = mjx.make_data(mx)
-    jax.eval_shape(lambda dd: physics.step(mx, dd, "exact", "unrolled"), d)
+    for kind in ("unrolled", "unrolled_barrier"):
+        jax.eval_shape(lambda dd, kind=kind: physics.step(mx, dd, "exact", kind), d)
+    # the barrier variant's step holds the barriers (and the plain one none of them)
+    text = {kind: jax.jit(lambda dd, kind=kind: physics.step(mx, dd, "exact", kind)).lower(d).as_text()
+            for kind in ("unrolled", "unrolled_barrier")}  # fmt: skip
+    assert "optimization_barrier" in text["unrolled_barrier"]
+    assert "optimization_barrier" not in text["unrolled"]
     monkeypatch.setattr(physics, "_mass_ops", lambda kind, calls: contextlib.nullcontext())
-    with pytest.raises(RuntimeError, match="did not call smooth.factor_m"):
-        jax.eval_shape(lambda dd: physics.step(mx, dd, "exact", "unrolled"), d)
+    for kind in ("unrolled", "unrolled_barrier"):
+        with pytest.raises(RuntimeError, match=f"mass_ops='{kind}'.*did not call smooth.factor_m"):
+            jax.eval_shape(lambda dd, kind=kind: physics.step(mx, dd, "exact", kind), d)
 
 
 def test_gathered_segment_sum_equals_jax_segment_sum():

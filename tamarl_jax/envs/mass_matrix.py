@@ -17,11 +17,12 @@ rounding (``tests/envs/test_contact_solver.py`` checks them against MJX's and ag
 ``barrier=True`` (``mass_ops="unrolled_barrier"``) puts an ``optimization_barrier`` between a routine's
 per-tree results and their reassembly into MJX's order. Why: the kernel profile of ``simple`` on one
 H200 (``benchmarks/RESULTS.md``, session 31) found fwd_acceleration's whole solve fused into one loop
-fusion whose output is the reassembled [B, nv] array, 617 us of a 5.4 ms step. A loop fusion computes
-each output element in its own thread, so every DoF's thread recomputes the chain of levels that it
-depends on, shared with the other DoFs of its tree. Behind the barrier, the fused outputs are the per-tree
-columns, whose elements are one (environment, tree) each, and one thread can compute a whole tree.
-That is the hypothesis; it is not measured yet. The arithmetic is the same.
+fusion whose output is the reassembled [B, nv] array: 617 us of the step's 6.05 ms of kernel time.
+A loop fusion computes each output element in its own thread, so every DoF's thread recomputes the
+chain of levels that it depends on, shared with the other DoFs of its tree. Behind the barrier, the
+fused outputs are the per-tree columns, whose elements are one (environment, tree) each, and one
+thread can compute a whole tree. That is the hypothesis; it is not measured yet. The arithmetic is the
+same.
 
 Dense models (``nv < 60`` by default, or ``jacobian=dense``) keep MJX's Cholesky: there is nothing to
 unroll. ``tamarl_jax.envs.physics.step`` installs these while it traces a step.

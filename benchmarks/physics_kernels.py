@@ -3,7 +3,7 @@
     # on the GPU: the wall time without ncu, then the optimized HLO of jit(scan(vmap(physics.step)))
     # and one profiled call under ncu (application-only: ncu's default also follows the compiler's
     # child processes and segfaulted; boost clock, as the timed runs)
-    python3 benchmarks/physics_kernels.py run --scenario simple --hlo $OUT/hlo0.txt.gz --json $OUT/plain.json
+    python3 benchmarks/physics_kernels.py run --scenario simple --json $OUT/plain.json
     ncu --target-processes application-only --apply-rules no --clock-control none \\
         --profile-from-start off --metrics gpu__time_duration.sum --csv \\
         python3 benchmarks/physics_kernels.py run --scenario simple --batch 16384 --hlo $OUT/hlo.txt.gz \\
@@ -164,10 +164,10 @@ def run(args) -> dict:
     t0 = time.perf_counter()
     exe = lowered.compile()
     compile_s = time.perf_counter() - t0
-    text = exe.as_text()
-    with gzip.open(args.hlo + ".tmp", "wt") as f:
-        f.write(text)
-    os.replace(args.hlo + ".tmp", args.hlo)
+    if args.hlo:  # the profiled run's; the timing-only run without ncu needs none
+        with gzip.open(args.hlo + ".tmp", "wt") as f:
+            f.write(exe.as_text())
+        os.replace(args.hlo + ".tmp", args.hlo)
     d = d0
     for _ in range(max(1, -(-args.warm // args.steps))):  # the warm-up steps, by the program itself
         d = exe(d)
@@ -329,7 +329,7 @@ def main(argv=None):
     r.add_argument("--repeats", type=int, default=5)
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="SceneConfig overrides")
-    r.add_argument("--hlo", required=True, help="where the optimized HLO text goes (.gz)")
+    r.add_argument("--hlo", default=None, help="where the optimized HLO text goes (.gz; for summarize)")
     r.add_argument("--json", default=None, help="timings of the run")
     s = sub.add_parser("summarize", help="join the HLO's scopes with ncu's kernel times")
     s.add_argument("hlo")

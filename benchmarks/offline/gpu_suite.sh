@@ -69,7 +69,7 @@ physkernels) k=${PK_S:-simple}  # GPU time and kernel count per MJX routine of o
        # processes and segfaulted, session 31), no rules, kernels at the boost clock as in the timed run;
        # the wall time comes from the same run without ncu first
        stage physkernels "${T_PK:-240}" bash -c "python3 $B/physics_kernels.py run --scenario $k --batch ${ENV_B:-16384} \
-       ${PK_ARGS:-} --hlo $OUT/hlo_${k}_plain.txt.gz --json $OUT/pk_${k}_plain.json; \
+       ${PK_ARGS:-} --json $OUT/pk_${k}_plain.json; \
        ncu --target-processes application-only --apply-rules no --clock-control none --profile-from-start off \
        --metrics gpu__time_duration.sum --csv \
        python3 $B/physics_kernels.py run --scenario $k --batch ${ENV_B:-16384} ${PK_ARGS:-} --hlo $OUT/hlo_$k.txt.gz \

@@ -21,8 +21,9 @@ fusion whose output is the reassembled [B, nv] array: 617 us of the step's 6.05 
 A loop fusion computes each output element in its own thread, so every DoF's thread recomputes the
 chain of levels that it depends on, shared with the other DoFs of its tree. Behind the barrier, the
 fused outputs are the per-tree columns, whose elements are one (environment, tree) each, and one
-thread can compute a whole tree. That is the hypothesis; it is not measured yet. The arithmetic is the
-same.
+thread can compute a whole tree. Measured on one H200 at batch 16384 (session 32): ``simple`` 3.74M
+physics steps/s against 3.01M without the barrier, ``complex`` 1.15M against 0.95M, hence the GPU
+default (``mass_ops="auto"``). The arithmetic is the same.
 
 Dense models (``nv < 60`` by default, or ``jacobian=dense``) keep MJX's Cholesky: there is nothing to
 unroll. ``tamarl_jax.envs.physics.step`` installs these while it traces a step.

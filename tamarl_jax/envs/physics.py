@@ -4,8 +4,9 @@ traced.
 
 ``solver_loop="exact"`` (default) replaces MJX's iterative solver by the exact contact-space solution of
 the same problem (:mod:`.contact_solver`; frictionless contacts only, which is all the scene has).
-``mass_ops="unrolled"`` (``"auto"``: on a GPU) replaces MJX's scatter-based sparse factor / solve /
-multiply by M with the same arithmetic written out per environment (:mod:`.mass_matrix`). Together, on
+``mass_ops="unrolled"`` (``"auto"``: ``"unrolled_barrier"`` on a GPU) replaces MJX's scatter-based
+sparse factor / solve / multiply by M with the same arithmetic written out per environment
+(:mod:`.mass_matrix`; the barrier added 1.2x more on one H200, session 32). Together, on
 one H100 at batch 16384: ``simple`` 2.99M physics steps/s against 1.94M for MJX's CG-3 with the
 unrolled loop below, ``complex`` 0.83M against 0.68M, and contact forces at the optimum of MuJoCo's problem
 where CG-3 stopped far from it (``benchmarks/contact_solver_probe.py``; ``benchmarks/RESULTS.md``,
@@ -205,13 +206,14 @@ def resolve_scatters(kind: str) -> str:
 
 
 def resolve_mass_ops(kind: str, backend: str | None = None) -> str:
-    """``"auto"`` is ``"unrolled"`` on a GPU (1.4x there) and ``"mjx"`` elsewhere (the straight-line code
-    is slower to compile and, on a CPU, to run); other values are checked and returned."""
+    """``"auto"`` is ``"unrolled_barrier"`` on a GPU (1.4x MJX's routines, and 1.2x more from the
+    barrier, ``benchmarks/RESULTS.md`` sessions 22 and 32) and ``"mjx"`` elsewhere (the straight-line
+    code is slower to compile and, on a CPU, to run); other values are checked and returned."""
     if kind not in MASS_OPS:
         raise ValueError(f"mass_ops must be one of {MASS_OPS}, got {kind!r}")
     if kind != "auto":
         return kind
-    return "unrolled" if (backend or jax.default_backend()) == "gpu" else "mjx"
+    return "unrolled_barrier" if (backend or jax.default_backend()) == "gpu" else "mjx"
 
 
 def step(model: mjx.Model, data: mjx.Data, solver_loop: str = "exact", mass_ops: str = "auto",

@@ -126,10 +126,11 @@ def test_gathered_scatters_are_installed_only_while_inside_and_auto_is_not_an_op
 
 
 def test_auto_mass_ops_are_unrolled_on_a_gpu_only():
-    assert physics.resolve_mass_ops("auto", "gpu") == "unrolled"
+    assert physics.resolve_mass_ops("auto", "gpu") == "unrolled_barrier"
     assert physics.resolve_mass_ops("auto", "cpu") == "mjx"
     assert physics.resolve_mass_ops("unrolled", "cpu") == "unrolled"
-    assert physics.resolve_mass_ops("auto") == ("unrolled" if jax.default_backend() == "gpu" else "mjx")
+    on_gpu = jax.default_backend() == "gpu"
+    assert physics.resolve_mass_ops("auto") == ("unrolled_barrier" if on_gpu else "mjx")
     from mujoco.mjx._src import smooth
 
     stock = smooth.factor_m

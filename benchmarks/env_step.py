@@ -332,7 +332,13 @@ def main(argv=None) -> dict:
         default=1,
         help="programs compiled at a time (>1: all cases' programs compile before any is timed)",
     )
-    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="EnvConfig overrides")
+    ap.add_argument(
+        "--set",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="EnvConfig overrides; scene.KEY=VALUE / safety.KEY=VALUE set their fields (scene.mass_ops=mjx)",
+    )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None, help="write {meta, rows} to this JSON file")
     args = ap.parse_args(argv)

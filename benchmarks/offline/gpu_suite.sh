@@ -38,7 +38,8 @@ env) stage env "${T_ENV:-200}" python3 $B/env.py --scenarios ${ENV_S:-simple com
        --contacts on --compile-workers 4 --c-threads "$(nproc)" --steps "${ENV_STEPS:-100}" \
        --repeats "${ENV_REP:-5}" --json "$OUT/env.json" ;;
 envstep) stage envstep "${T_STEP:-260}" python3 $B/env_step.py --scenarios ${STEP_S:-simple complex} \
-       --batches ${STEP_B:-16384} --variants ${STEP_V:-physics full topology} --compile-workers ${STEP_W:-1} --json "$OUT/env_step.json" ;;
+       --batches ${STEP_B:-16384} --variants ${STEP_V:-physics full topology} --compile-workers ${STEP_W:-1} ${STEP_ARGS:-} \
+       --json "$OUT/env_step.json" ;;
 parts) stage parts "${T_PARTS:-240}" bash -c "cd $B && python3 env_step_parts.py --scenario ${PARTS_S:-complex} \
        --batch ${PARTS_B:-16384} --steps 10 --warm 10 --repeats 2 --json $OUT/parts.json" ;;
 topo) # SM clock, power and throttle reasons sampled every 250 ms while the kernels run (host-timed

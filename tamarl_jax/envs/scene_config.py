@@ -132,9 +132,9 @@ class SceneConfig:
     solver_loop: str = "exact"
     # MJX's sparse factor / solve / multiply by M: "unrolled" writes them out per environment (the same
     # arithmetic; 1.4x the physics steps/s on an H100 with "exact", slower to compile and, on a CPU, to
-    # run), "mjx" keeps MJX's scatters, "auto" (default): "unrolled" on a GPU, "mjx" otherwise;
+    # run), "mjx" keeps MJX's scatters, "auto" (default): "unrolled_barrier" on a GPU, "mjx" otherwise;
     # "unrolled_barrier": "unrolled" with each routine's per-tree results materialised before they are
-    # put back in MJX's order (.mass_matrix; not yet measured on a GPU, so never the default)
+    # put back in MJX's order (.mass_matrix; 1.2x "unrolled" on an H200, simple and complex, session 32)
     mass_ops: str = "auto"
     # MJX's scatters with indices fixed by the model (tree scans' child-to-parent sums, hinge quaternions,
     # M's armature): "mjx" (default) keeps MJX's scatters; "gather" writes them as gathers (.static_scatters;

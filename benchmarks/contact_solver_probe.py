@@ -66,7 +66,7 @@ def probe(name: str, batch: int, warm: int, every: int, max_passes: int, seed: i
     ctrl = jax.vmap(lambda c: scene.section_commands_to_ctrl(c, idx))(jnp.asarray(cmd, jnp.float32))
     d = jax.jit(jax.vmap(lambda c: mjx.make_data(mx).replace(ctrl=c)))(ctrl)
     run = jax.jit(lambda x: jax.lax.fori_loop(0, every, lambda _, y: jax.vmap(
-        lambda z: physics.step(mx, z, cfg.solver_loop, cfg.mass_ops, cfg.scatters))(y), x))  # fmt: skip
+        lambda z: physics.scene_step(mx, z, cfg))(y), x))  # fmt: skip
     states = []
     for _ in range(warm // every):
         d = run(d)

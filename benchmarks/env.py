@@ -71,7 +71,7 @@ def _commands(index: scene.SceneIndex, batch: int, seed: int) -> np.ndarray:
 
 # --------------------------------------------------------------------------- MJX
 def lower_mjx(model: mujoco.MjModel, batch: int, steps: int, solver_loop: str = "exact",
-              mass_ops: str = "auto", scatters: str = "mjx"):  # fmt: skip
+              mass_ops: str = "auto", scatters: str = "mjx", tree_scans: str = "mjx"):  # fmt: skip
     """(lowered jit(scan(vmap(physics.step))) for [B] environments, its batched data maker, lower s)."""
     mx = mjx.put_model(model)
 
@@ -80,8 +80,8 @@ def lower_mjx(model: mujoco.MjModel, batch: int, steps: int, solver_loop: str = 
 
     def run(d):
         def body(d, _):
-            step = jax.vmap(physics.step, in_axes=(None, 0, None, None, None))
-            return step(mx, d, solver_loop, mass_ops, scatters), None
+            step = jax.vmap(physics.step, in_axes=(None, 0, None, None, None, None))
+            return step(mx, d, solver_loop, mass_ops, scatters, tree_scans), None
 
         return jax.lax.scan(body, d, None, length=steps)[0]
 
@@ -307,14 +307,14 @@ def main(argv=None) -> dict:
         flush=True,
     )
 
-    cases = []  # (scenario, options label, contacts, batch, model, index, (solver loop, mass ops, tree ops))
+    cases = []  # (scenario, options label, contacts, batch, model, index, (solver loop, mass ops, ...))
     for name in args.scenarios:
         for label, opts in sweep.items():
             for c in args.contacts:
                 opts_all = {**args.overrides, **opts}
                 cfg = scene.make_scene_config(name, arm_obstacle_contacts=c == "on", **opts_all)
                 model, index = scene.build_model(cfg)
-                loop = (cfg.solver_loop, cfg.mass_ops, cfg.scatters)
+                loop = (cfg.solver_loop, cfg.mass_ops, cfg.scatters, cfg.tree_scans)
                 cases += [(name, label, c, b, model, index, loop) for b in args.batches]
 
     compiled = {}  # (scenario, options, contacts, batch) -> (executable, data maker, compile s)

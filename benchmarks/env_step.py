@@ -134,7 +134,7 @@ def physics_program(env, batch: int, steps: int):
         cmd = prev + jnp.clip(want - prev, -rate, rate)
         d = d.replace(ctrl=scene.section_commands_to_ctrl(cmd, idx))
         sc = env.cfg.scene
-        step = lambda x: physics.step(mx, x, sc.solver_loop, sc.mass_ops, sc.scatters)  # noqa: E731
+        step = lambda x: physics.scene_step(mx, x, sc)  # noqa: E731
         return lax.fori_loop(0, substeps, lambda _, x: step(x), d), cmd
 
     def run(carry, key):

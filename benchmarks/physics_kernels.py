@@ -156,7 +156,7 @@ def run(args) -> dict:
     d0 = jax.jit(jax.vmap(lambda c: mjx.make_data(mx).replace(ctrl=c)))(ctrl)
 
     def rollout(d):
-        step = lambda y: physics.step(mx, y, cfg.solver_loop, cfg.mass_ops, cfg.scatters)  # noqa: E731
+        step = lambda y: physics.scene_step(mx, y, cfg)  # noqa: E731
         return jax.lax.scan(lambda c, _: (jax.vmap(step)(c), None), d, None, length=args.steps)[0]
 
     with scoped_routines():  # physics.step enters its own swaps while tracing, over these
@@ -188,7 +188,7 @@ def run(args) -> dict:
     out = dict(device=f"{dev.platform}:{dev.device_kind}", jax=jax.__version__, scenario=args.scenario,
                batch=args.batch, steps=args.steps, warm=args.warm, solver_loop=cfg.solver_loop,
                mass_ops=physics.resolve_mass_ops(cfg.mass_ops),
-               scatters=cfg.scatters, compile_s=compile_s, call_s=wall,
+               scatters=cfg.scatters, tree_scans=cfg.tree_scans, compile_s=compile_s, call_s=wall,
                us_per_env_step=wall / (args.steps * args.batch) * 1e6, profiled_region=profiled,
                profiler=prof[2] if prof else None, profiler_rc=[started, stopped])  # fmt: skip
     print(f"# {out}", file=sys.stderr, flush=True)  # stdout is ncu's CSV

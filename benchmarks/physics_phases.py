@@ -127,19 +127,19 @@ def main(argv=None) -> dict:
     ctrl = jnp.asarray(_commands(index, args.batch, args.seed), jnp.float32)
     d0 = jax.jit(jax.vmap(lambda c: mjx.make_data(mx).replace(ctrl=c)))(ctrl)
     full = jax.jit(lambda d: jax.lax.fori_loop(0, args.warm, lambda _, x: jax.vmap(
-        lambda y: physics.step(mx, y, cfg.solver_loop, cfg.mass_ops, cfg.scatters))(x), d))  # fmt: skip
+        lambda y: physics.scene_step(mx, y, cfg))(x), d))  # fmt: skip
     d0 = jax.block_until_ready(full(d0))
     dev = jax.devices()[0]
     device = f"{dev.platform}:{dev.device_kind}"
     active = int((np.asarray(d0._impl.contact.dist) < 0).sum(-1).max()) if d0._impl.contact.dist.size else 0
     print(f"# {device}, jax {jax.__version__}, {args.scenario} (nv {model.nv}), batch {args.batch}, "
           f"{args.steps} trips per call, best of {args.repeats}; solver_loop {cfg.solver_loop}, mass_ops "
-          f"{cfg.mass_ops}, scatters {cfg.scatters}, overrides "
+          f"{cfg.mass_ops}, scatters {cfg.scatters}, tree_scans {cfg.tree_scans}, overrides "
           f"{over}; state after {args.warm} steps, up to {active} active contacts per environment",
           flush=True)  # fmt: skip
     print(f"{'phase':>50} {'compile s':>9} {'prefix us/step':>14} {'phase us/step':>13} {'share':>6}")
     steps_fns, rows, prev = phases(cfg.solver_loop), [], 0.0
-    with physics._mass_ops(cfg.mass_ops, []), physics._scatters(cfg.scatters, []):  # the scene's routines
+    with physics.routines(cfg):  # the scene's routines
         lowered = [prefix_rollout(mx, args.steps, [f for _, f in steps_fns[:k]]).lower(d0)  # tracing: serial
                    for k in range(1, len(steps_fns) + 1)]  # fmt: skip
 
@@ -168,9 +168,9 @@ def main(argv=None) -> dict:
         print(f"{r['phase']:>50} {r['compile_s']:9.1f} {r['prefix_us']:14.4f} {r['phase_us']:13.4f} "
               f"{100 * r['share']:5.1f}%")  # fmt: skip
     # The last prefix is the whole step: the same state as physics.step from the same data.
-    with physics._mass_ops(cfg.mass_ops, []), physics._scatters(cfg.scatters, []):
+    with physics.routines(cfg):
         one = prefix_rollout(mx, 1, [f for _, f in steps_fns])(d0)
-    ref = jax.jit(jax.vmap(lambda y: physics.step(mx, y, cfg.solver_loop, cfg.mass_ops, cfg.scatters)))(d0)
+    ref = jax.jit(jax.vmap(lambda y: physics.scene_step(mx, y, cfg)))(d0)
     diff = float(jnp.max(jnp.abs(one.qpos - ref.qpos)))
     print(f"# whole-step prefix against physics.step after one step: max |dq| = {diff:.2e}; physics "
           f"steps/s implied by the whole prefix: {1e6 / total:,.0f}")  # fmt: skip

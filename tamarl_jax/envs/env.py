@@ -459,7 +459,7 @@ class MultiArmEnv:
         loop, mx = cfg.scene.solver_loop, self.mjx_model
 
         def substep(_, carry):
-            d, n = physics.step(mx, carry[0], loop, cfg.scene.mass_ops, cfg.scene.scatters), carry[1]
+            d, n = physics.scene_step(mx, carry[0], cfg.scene), carry[1]
             return d, (n + contact_solver.unsettled(mx, d)) if loop == "exact" else n
 
         data, unsettled = lax.fori_loop(0, cfg.scene.substeps, substep, (data, jnp.zeros((), jnp.int32)))

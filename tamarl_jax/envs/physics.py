@@ -31,7 +31,9 @@ How: while ``mjx.step`` is traced, names inside MJX's modules are swapped (the s
 for a view whose ``lax.while_loop`` is the unrolled loop; the forward module's ``solver`` for a view
 whose ``solve`` is the exact one; ``smooth.factor_m``, ``smooth.solve_m`` and ``support.mul_m``; the
 scan module's ``jax`` for a view whose ``ops.segment_sum`` is the gathered one; ``smooth``'s ``math``
-and ``support`` for views with the gathered quaternion and ``make_m``), and swapped back afterwards.
+and ``support`` for views with the gathered quaternion and ``make_m``; with ``tree_scans="barrier"``
+the scan module's ``body_tree``, for one whose per-level ``_nvmap`` ends in a barrier), and swapped
+back afterwards.
 This touches private MJX modules, so it is checked: if a step with constraint
 rows is traced and the replacement was never called (a changed MJX), the step raises instead of
 silently falling back; the pinned mujoco-mjx version is the one it was tested with.
@@ -58,7 +60,7 @@ from mujoco.mjx._src import smooth, support
 from mujoco.mjx._src import solver as _mjx_solver
 
 from tamarl_jax.envs import contact_solver, mass_matrix, static_scatters
-from tamarl_jax.envs.scene_config import MASS_OPS, SCATTERS, SOLVER_LOOPS
+from tamarl_jax.envs.scene_config import MASS_OPS, SCATTERS, SOLVER_LOOPS, TREE_SCANS
 
 _HINGE = int(mujoco.mjtJoint.mjJNT_HINGE)
 _LOCK = threading.RLock()  # the swap is module-global: one trace at a time goes through it
@@ -198,6 +200,50 @@ def _scatters(kind: str, calls: list):
         yield
 
 
+@contextlib.contextmanager
+def _tree_scans(kind: str, calls: list):
+    """While inside (``kind`` "barrier"), every tree level of MJX's ``scan.body_tree`` ends in an
+    ``optimization_barrier``: a level's results are then computed once and read by the next level and
+    by the reassembly, where otherwise XLA may fuse several levels into one loop fusion whose every
+    output element recomputes its body's ancestors (the pattern the mass-matrix barrier removed).
+    ``calls`` gets "body_tree" each time a scan is traced. ``scan.flat`` (no levels) is untouched."""
+    if resolve_tree_scans(kind) == "mjx":
+        yield
+        return
+
+    stock_nvmap, stock_tree = _mjx_scan._nvmap, _mjx_scan.body_tree
+
+    def nvmap(f, *args):
+        return jax.lax.optimization_barrier(stock_nvmap(f, *args))
+
+    def body_tree(*args, **kwargs):
+        calls.append("body_tree")
+        with _patched(_mjx_scan, _nvmap=nvmap):  # body_tree's one per-level vmap
+            return stock_tree(*args, **kwargs)
+
+    with _patched(_mjx_scan, body_tree=body_tree):
+        yield
+
+
+def resolve_tree_scans(kind: str) -> str:
+    """``kind``, checked (no ``"auto"``: the barrier is not measured on a GPU yet)."""
+    if kind not in TREE_SCANS:
+        raise ValueError(f"tree_scans must be one of {TREE_SCANS}, got {kind!r}")
+    return kind
+
+
+@contextlib.contextmanager
+def routines(scene_cfg):
+    """While inside, MJX's M routines, static-index scatters and tree scans are those ``scene_cfg`` (a
+    :class:`SceneConfig`) names: for tracing parts of a step (``benchmarks/physics_phases.py``)."""
+    with (
+        _mass_ops(scene_cfg.mass_ops, []),
+        _scatters(scene_cfg.scatters, []),
+        _tree_scans(scene_cfg.tree_scans, []),
+    ):
+        yield
+
+
 def resolve_scatters(kind: str) -> str:
     """``kind``, checked (no ``"auto"``: gathers were slower on both platforms measured)."""
     if kind not in SCATTERS:
@@ -216,18 +262,32 @@ def resolve_mass_ops(kind: str, backend: str | None = None) -> str:
     return "unrolled_barrier" if (backend or jax.default_backend()) == "gpu" else "mjx"
 
 
+def scene_step(model: mjx.Model, data: mjx.Data, scene_cfg) -> mjx.Data:
+    """:func:`step` with the options of ``scene_cfg`` (a :class:`SceneConfig`): the one call every
+    rollout uses, so that a new physics option reaches all of them."""
+    return step(model, data, scene_cfg.solver_loop, scene_cfg.mass_ops, scene_cfg.scatters,
+                scene_cfg.tree_scans)  # fmt: skip
+
+
 def step(model: mjx.Model, data: mjx.Data, solver_loop: str = "exact", mass_ops: str = "auto",
-         scatters: str = "mjx") -> mjx.Data:  # fmt: skip
+         scatters: str = "mjx", tree_scans: str = "mjx") -> mjx.Data:  # fmt: skip
     """``mjx.step(model, data)``, with the solver loop as ``solver_loop`` says, MJX's sparse
-    mass-matrix routines as ``mass_ops`` says and its static-index scatters as ``scatters`` says (module
-    doc)."""
+    mass-matrix routines as ``mass_ops`` says, its static-index scatters as ``scatters`` says and its
+    body-tree scans as ``tree_scans`` says (module doc)."""
     if solver_loop not in SOLVER_LOOPS:
         raise ValueError(f"solver_loop must be one of {SOLVER_LOOPS}, got {solver_loop!r}")
     mass_ops, scatters = resolve_mass_ops(mass_ops), resolve_scatters(scatters)
+    tree_scans = resolve_tree_scans(tree_scans)
     calls: list = []
     scatter_calls: list = []
-    with _mass_ops(mass_ops, calls), _scatters(scatters, scatter_calls):
+    tree_calls: list = []
+    with _mass_ops(mass_ops, calls), _scatters(scatters, scatter_calls), _tree_scans(tree_scans, tree_calls):
         out = _step(model, data, solver_loop)
+    if tree_scans == "barrier" and not tree_calls:
+        raise RuntimeError(
+            "tree_scans='barrier': MJX's step did not call scan.body_tree while tracing (a mujoco-mjx other "
+            "than the pinned one?); use tree_scans='mjx'"
+        )
     if scatters == "gather":
         hinges = (model.jnt_type == _HINGE).any()
         want = {"segment_sum", "make_m"} | ({"axis_angle_to_quat"} if hinges else set())
@@ -280,7 +340,11 @@ __all__ = [
     "SOLVER_LOOPS",
     "SCATTERS",
     "resolve_mass_ops",
+    "TREE_SCANS",
     "resolve_scatters",
+    "resolve_tree_scans",
+    "routines",
+    "scene_step",
     "step",
     "unrolled_while_loop",
     "unrolled_while_loop_scan",

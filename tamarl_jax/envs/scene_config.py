@@ -31,6 +31,7 @@ import numpy as np
 SOLVER_LOOPS = ("unrolled", "unrolled_all", "while", "exact")  # how .physics.step runs the constraint solver
 MASS_OPS = ("auto", "mjx", "unrolled", "unrolled_barrier")  # MJX's sparse M routines (.mass_matrix)
 SCATTERS = ("mjx", "gather")  # MJX's static-index scatters, or gathers (.static_scatters)
+TREE_SCANS = ("mjx", "barrier")  # MJX's body-tree scans as they are, or with a barrier after each level
 
 
 @dataclass(frozen=True)
@@ -141,6 +142,11 @@ class SceneConfig:
     # the same terms), measured slower on an H200 (2.84M against 3.02M physics steps/s, simple) and on a
     # CPU (benchmarks/RESULTS.md, sessions 28-29), kept for the record and for other GPUs
     scatters: str = "mjx"
+    # MJX's body-tree scans (kinematics, com_pos, crb, com_vel, rne): "mjx" (default) as they are;
+    # "barrier" ends each tree level in an optimization_barrier (.physics; the same arithmetic), so that
+    # no fusion recomputes a body's ancestors (session 31's profile: a 1,070-instruction com_vel fusion
+    # writing the reassembled [60, B] output); not measured on a GPU yet, so not the default
+    tree_scans: str = "mjx"
     jacobian: str = "auto"  # dense | sparse | auto (MJX: sparse when nv >= 60)
     eulerdamp: bool = True  # implicit joint damping in Euler (one more factorization of M per step)
     gravity: float = 0.0  # m/s^2; arms are taken as gravity-compensated (see module doc)
@@ -177,6 +183,8 @@ class SceneConfig:
             raise ValueError(f"mass_ops must be one of {MASS_OPS}, got {self.mass_ops!r}")
         if self.scatters not in SCATTERS:
             raise ValueError(f"scatters must be one of {SCATTERS}, got {self.scatters!r}")
+        if self.tree_scans not in TREE_SCANS:
+            raise ValueError(f"tree_scans must be one of {TREE_SCANS}, got {self.tree_scans!r}")
         if not (isinstance(self.obstacle_shift, int | float) and 0 <= self.obstacle_shift < math.inf):
             raise ValueError(f"obstacle_shift must be a finite number >= 0, got {self.obstacle_shift!r}")
 

@@ -249,6 +249,46 @@ def test_gathered_static_scatters_are_traced_or_the_step_fails(pressing_states, 
         jax.eval_shape(lambda dd: physics.step(mx, dd, "exact", "mjx", "gather"), d)
 
 
+def _tree_routines(mx, y):
+    """MJX's body-tree scans in step order (rne has two), and what each of them writes."""
+    y = smooth.com_pos(mx, smooth.kinematics(mx, y))
+    y = smooth.crb(mx, y)
+    y = smooth.rne(mx, smooth.com_vel(mx, y))
+    return dict(xpos=y.xpos, xquat=y.xquat, subtree_com=y.subtree_com, cinert=y._impl.cinert,
+                crb=y._impl.crb, cvel=y.cvel, cdof_dot=y.cdof_dot, qfrc_bias=y.qfrc_bias)  # fmt: skip
+
+
+def test_tree_scan_barriers_change_no_value(pressing_states):
+    """tree_scans='barrier' ends every level of the tree scans in an optimization_barrier: where XLA may
+    fuse changes, the arithmetic does not."""
+    mx, d = pressing_states
+    ref = jax.jit(jax.vmap(lambda y: _tree_routines(mx, y)))(d)
+    calls: list = []
+    with physics._tree_scans("barrier", calls):
+        fenced_fn = jax.jit(jax.vmap(lambda y: _tree_routines(mx, y)))
+        ours = fenced_fn(d)
+        text = fenced_fn.lower(d).as_text()
+    assert calls.count("body_tree") == 6  # kinematics, com_pos, crb, com_vel, rne (down, then up)
+    parent, depth = np.asarray(mx.body_parentid), np.zeros(mx.nbody, int)
+    for b in range(1, mx.nbody):
+        depth[b] = depth[parent[b]] + 1
+    # at least one barrier per tree level (below the world body) in each of the six scans
+    assert text.count("optimization_barrier") >= 6 * depth.max() > 6
+    assert "optimization_barrier" not in jax.jit(jax.vmap(lambda y: _tree_routines(mx, y))).lower(d).as_text()
+    for name in ref:
+        r, o = np.asarray(ref[name]), np.asarray(ours[name])
+        np.testing.assert_allclose(o, r, rtol=1e-6, atol=1e-6 * np.abs(r).max(), err_msg=name)
+
+
+def test_tree_scan_barriers_are_traced_or_the_step_fails(pressing_states, monkeypatch):
+    mx, _ = pressing_states
+    d = mjx.make_data(mx)
+    jax.eval_shape(lambda dd: physics.step(mx, dd, "exact", "mjx", "mjx", "barrier"), d)
+    monkeypatch.setattr(physics, "_tree_scans", lambda kind, calls: contextlib.nullcontext())
+    with pytest.raises(RuntimeError, match="tree_scans='barrier'.*did not call scan.body_tree"):
+        jax.eval_shape(lambda dd: physics.step(mx, dd, "exact", "mjx", "mjx", "barrier"), d)
+
+
 def test_solve_records_unsettled_active_sets_in_solver_niter(pressing_states):
     """solver_niter is iterations where lcp's active set settled and iterations + 1 where it had not."""
     mx, d = pressing_states

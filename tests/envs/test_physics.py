@@ -109,6 +109,10 @@ def test_unknown_solver_loop_is_rejected(contact_model):
         physics.step(mx, mjx.make_data(mx), "exact", "mjx", "scatter")
     with pytest.raises(ValueError, match="scatters must be one of"):
         scene.make_scene_config("simple", scatters="unrolled")
+    with pytest.raises(ValueError, match="tree_scans must be one of"):
+        physics.step(mx, mjx.make_data(mx), "exact", "mjx", "mjx", "fenced")
+    with pytest.raises(ValueError, match="tree_scans must be one of"):
+        scene.make_scene_config("simple", tree_scans="auto")  # no platform choice until it is measured
 
 
 def test_gathered_scatters_are_installed_only_while_inside_and_auto_is_not_an_option():

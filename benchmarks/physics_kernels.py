@@ -12,6 +12,7 @@
     python3 benchmarks/physics_kernels.py summarize $OUT/hlo.txt.gz $OUT/ncu.csv --meta $OUT/ncu.json \\
         --wall $OUT/plain.json --json $OUT/kernels.json
     python3 benchmarks/physics_kernels.py scatters $OUT/hlo.txt.gz
+    python3 benchmarks/physics_kernels.py top $OUT/hlo.txt.gz $OUT/ncu.csv  # the largest kernels
 
 Why: ``benchmarks/physics_phases.py`` times prefixes of the step, which says how much each phase adds
 but not which of its routines, nor how much of a phase is kernels launched one after another (every
@@ -251,20 +252,72 @@ def _kernel_key(name: str) -> str:
     return re.sub(r"[.\-]", "_", name)
 
 
+def _ncu_rows(csv_path: str) -> list[dict]:
+    opener = gzip.open if csv_path.endswith(".gz") else open
+    with opener(csv_path, "rt") as f:
+        lines = [ln for ln in f if ln.startswith('"')]  # ncu's CSV rows; its own log lines start with ==
+    return list(csv.DictReader(io.StringIO("".join(lines))))
+
+
+def _kernel_us(row: dict) -> float:
+    return float(row["Metric Value"].replace(",", "")) * _UNITS[row["Metric Unit"]]
+
+
+def top_kernels(hlo_path: str, csv_path: str, steps: int = 2, n: int = 25) -> list[dict]:
+    """The ``n`` kernels with the most GPU time: per step, their scope, the instruction count of the
+    fused computation they run and their output shape. Why: a loop fusion of ~1,000 instructions
+    whose output is a reassembled [nv, B] array is the sign of recomputation that session 31's
+    profile found in the mass-matrix solve (and that ``mass_ops="unrolled_barrier"`` removed)."""
+    with gzip.open(hlo_path, "rt") as f:
+        text = f.read()
+    scopes = {_kernel_key(k): v for k, v in hlo_scopes(text).items()}
+    sizes: dict[str, int] = defaultdict(int)
+    launches: dict[str, tuple[str | None, str]] = {}
+    current = None
+    for line in text.splitlines():
+        m = _COMP.match(line)
+        if m and "=" not in line.split("{")[0]:
+            current = m.group(1)
+            continue
+        if current is not None and "=" in line:
+            sizes[current] += 1
+        im = _INSTR.match(line)
+        if im:
+            calls = _CALLS.search(line)
+            shape = line.split("=", 1)[1].split()[0]
+            launches[_kernel_key(im.group(1))] = (calls.group(1) if calls else None, shape)
+    us: dict[str, float] = defaultdict(float)
+    count: dict[str, int] = defaultdict(int)
+    for r in _ncu_rows(csv_path):
+        if r.get("Metric Name") == "gpu__time_duration.sum":
+            key = _kernel_key(r["Kernel Name"].split("(")[0].strip())
+            us[key] += _kernel_us(r)
+            count[key] += 1
+    total = sum(us.values())
+    out = []
+    for key in sorted(us, key=lambda k: -us[k])[:n]:
+        called, shape = launches.get(key, (None, "?"))
+        out.append(dict(kernel=key, us_per_step=us[key] / steps, share=us[key] / total,
+                        launches_per_step=count[key] / steps, scope=scopes.get(key, "(library kernel)"),
+                        instructions=sizes.get(called, 0) if called else 0, shape=shape))  # fmt: skip
+    print(f"{'us/step':>8} {'share':>6} {'n/step':>6} {'scope':>36} {'instrs':>6}  kernel, output shape")
+    for k in out:
+        print(f"{k['us_per_step']:8.1f} {100 * k['share']:5.1f}% {k['launches_per_step']:6.1f} "
+              f"{k['scope']:>36} {k['instructions']:6d}  {k['kernel']}, {k['shape'][:50]}")  # fmt: skip
+    return out
+
+
 def summarize(hlo_path: str, csv_path: str, meta: dict | None = None, wall: dict | None = None) -> dict:
     with gzip.open(hlo_path, "rt") as f:
         scopes = {_kernel_key(k): v for k, v in hlo_scopes(f.read()).items()}
-    with open(csv_path) as f:
-        lines = [ln for ln in f if ln.startswith('"')]  # ncu's CSV rows; its own log lines start with ==
-    rows = list(csv.DictReader(io.StringIO("".join(lines))))
+    rows = _ncu_rows(csv_path)
     per_scope: dict[str, list[float]] = defaultdict(lambda: [0.0, 0])
     unmatched: dict[str, list[float]] = defaultdict(lambda: [0.0, 0])
     kernels = 0
     for r in rows:
         if r.get("Metric Name") != "gpu__time_duration.sum":
             continue
-        name, unit = r["Kernel Name"], r["Metric Unit"]
-        t = float(r["Metric Value"].replace(",", "")) * _UNITS[unit]
+        name, t = r["Kernel Name"], _kernel_us(r)
         key = _kernel_key(name.split("(")[0].strip())
         scope = scopes.get(key)
         if scope is None:  # cuBLAS/cuSOLVER kernels and anything not named after an HLO instruction
@@ -341,9 +394,16 @@ def main(argv=None):
         "scatters", help="count the scatter instructions of an HLO dump, per scope (any device)"
     )
     c.add_argument("hlo")
+    t = sub.add_parser("top", help="the kernels with the most GPU time: scope, fused instructions, shape")
+    t.add_argument("hlo")
+    t.add_argument("csv", help="ncu's CSV (or .csv.gz)")
+    t.add_argument("--steps", type=int, default=2, help="physics steps in the profiled call")
+    t.add_argument("-n", type=int, default=25)
     args = ap.parse_args(argv)
     if args.cmd == "run":
         return run(args)
+    if args.cmd == "top":
+        return top_kernels(args.hlo, args.csv, args.steps, args.n)
     if args.cmd == "scatters":
         return count_scatters(args.hlo)
     from tamarl_jax.train.run_dir import write_json_atomic

@@ -307,7 +307,8 @@ def main(argv=None) -> dict:
         flush=True,
     )
 
-    cases = []  # (scenario, options label, contacts, batch, model, index, (solver loop, mass ops, ...))
+    # (scenario, options label, contacts, batch, model, index, (solver loop, mass ops, scatters, tree scans))
+    cases = []
     for name in args.scenarios:
         for label, opts in sweep.items():
             for c in args.contacts:

@@ -70,9 +70,9 @@ def _commands(index: scene.SceneIndex, batch: int, seed: int) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- MJX
-def lower_mjx(model: mujoco.MjModel, batch: int, steps: int, solver_loop: str = "exact",
-              mass_ops: str = "auto", scatters: str = "mjx", tree_scans: str = "mjx"):  # fmt: skip
-    """(lowered jit(scan(vmap(physics.step))) for [B] environments, its batched data maker, lower s)."""
+def lower_mjx(model: mujoco.MjModel, batch: int, steps: int, cfg: scene.SceneConfig):
+    """(lowered jit(scan(vmap(physics.step))) for [B] environments with ``cfg``'s physics options, its
+    batched data maker, lower s)."""
     mx = mjx.put_model(model)
 
     def make(ctrl):
@@ -80,8 +80,7 @@ def lower_mjx(model: mujoco.MjModel, batch: int, steps: int, solver_loop: str = 
 
     def run(d):
         def body(d, _):
-            step = jax.vmap(physics.step, in_axes=(None, 0, None, None, None, None))
-            return step(mx, d, solver_loop, mass_ops, scatters, tree_scans), None
+            return jax.vmap(lambda x: physics.scene_step(mx, x, cfg))(d), None
 
         return jax.lax.scan(body, d, None, length=steps)[0]
 
@@ -307,16 +306,14 @@ def main(argv=None) -> dict:
         flush=True,
     )
 
-    # (scenario, options label, contacts, batch, model, index, (solver loop, mass ops, scatters, tree scans))
-    cases = []
+    cases = []  # (scenario, options label, contacts, batch, model, index, scene config)
     for name in args.scenarios:
         for label, opts in sweep.items():
             for c in args.contacts:
                 opts_all = {**args.overrides, **opts}
                 cfg = scene.make_scene_config(name, arm_obstacle_contacts=c == "on", **opts_all)
                 model, index = scene.build_model(cfg)
-                loop = (cfg.solver_loop, cfg.mass_ops, cfg.scatters, cfg.tree_scans)
-                cases += [(name, label, c, b, model, index, loop) for b in args.batches]
+                cases += [(name, label, c, b, model, index, cfg) for b in args.batches]
 
     compiled = {}  # (scenario, options, contacts, batch) -> (executable, data maker, compile s)
     if "mjx" in args.engines and args.compile_workers > 1:  # all compiles first, several at a time
@@ -324,9 +321,9 @@ def main(argv=None) -> dict:
         print(f"# compiling {len(cases)} MJX programs, {args.compile_workers} at a time", file=sys.stderr)
         with concurrent.futures.ThreadPoolExecutor(args.compile_workers) as pool:
             futures = {}
-            for name, label, c, b, model, _, loop in cases:
+            for name, label, c, b, model, _, cfg in cases:
                 # tracing holds the GIL: serial
-                lowered, make, lower_s = lower_mjx(model, b, args.steps, *loop)
+                lowered, make, lower_s = lower_mjx(model, b, args.steps, cfg)
                 futures[name, label, c, b] = (pool.submit(_compile, lowered, lower_s), make)
             for key, (fut, make) in futures.items():
                 exe, secs = fut.result()
@@ -335,7 +332,7 @@ def main(argv=None) -> dict:
 
     print(" ".join(f"{name:>{w}}" for name, w in COLUMNS), flush=True)
     rows = []
-    for name, label, c, b, model, index, loop in cases:
+    for name, label, c, b, model, index, cfg in cases:
         ctrl = _commands(index, b, args.seed)
         base = dict(scenario=name, options=label, contacts=c, batch=b, steps=args.steps, nv=model.nv,
                     nu=model.nu, device=device)  # fmt: skip
@@ -352,7 +349,7 @@ def main(argv=None) -> dict:
         if "mjx" in args.engines:
             key = (name, label, c, b)
             if key not in compiled:  # one at a time: compile right before timing
-                lowered, make, lower_s = lower_mjx(model, b, args.steps, *loop)
+                lowered, make, lower_s = lower_mjx(model, b, args.steps, cfg)
                 exe, secs = _compile(lowered, lower_s)
                 compiled[key] = (exe, make, secs)
             exe, make, comp = compiled[key]

@@ -36,6 +36,7 @@ import argparse
 import contextlib
 import csv
 import ctypes
+import dataclasses
 import functools
 import glob
 import gzip
@@ -215,13 +216,21 @@ def scope_chain(op_name: str) -> str:
     return ">".join(parts) or "(other)"
 
 
-def hlo_scopes(text: str) -> dict[str, str]:
-    """{instruction name: scope chain} for every top-level instruction that launches a kernel.
+@dataclasses.dataclass
+class _Hlo:
+    """One pass over an optimized HLO dump: per computation, the scope chains of its instructions and
+    how many there are; per top-level instruction, the computation it calls, its own chain and its
+    output shape."""
 
-    A fusion's scope is the most common chain among the instructions of its fused computation (its
-    own metadata is its root's, which for a multi-output fusion is a tuple without one)."""
-    comp_chains: dict[str, list[str]] = defaultdict(list)
-    instr: dict[str, tuple[str | None, str]] = {}
+    chains: dict[str, list[str]]
+    sizes: dict[str, int]
+    instrs: dict[str, tuple[str | None, str, str]]
+
+
+def _walk_hlo(text: str) -> _Hlo:
+    chains: dict[str, list[str]] = defaultdict(list)
+    sizes: dict[str, int] = defaultdict(int)
+    instrs: dict[str, tuple[str | None, str, str]] = {}
     current = None
     for line in text.splitlines():
         m = _COMP.match(line)
@@ -229,16 +238,28 @@ def hlo_scopes(text: str) -> dict[str, str]:
             current = m.group(1)
             continue
         op = _OPNAME.search(line)
-        if current is not None and op:
-            comp_chains[current].append(scope_chain(op.group(1)))
+        if current is not None:
+            sizes[current] += "=" in line
+            if op:
+                chains[current].append(scope_chain(op.group(1)))
         im = _INSTR.match(line)
         if im:
             calls = _CALLS.search(line)
             own = scope_chain(op.group(1)) if op else "(other)"
-            instr[im.group(1)] = (calls.group(1) if calls else None, own)
+            shape = line.split("=", 1)[1].split()[0]
+            instrs[im.group(1)] = (calls.group(1) if calls else None, own, shape)
+    return _Hlo(chains, sizes, instrs)
+
+
+def hlo_scopes(text: str | _Hlo) -> dict[str, str]:
+    """{instruction name: scope chain} for every top-level instruction that launches a kernel.
+
+    A fusion's scope is the most common chain among the instructions of its fused computation (its
+    own metadata is its root's, which for a multi-output fusion is a tuple without one)."""
+    hlo = _walk_hlo(text) if isinstance(text, str) else text
     out = {}
-    for name, (called, own) in instr.items():
-        chains = [c for c in comp_chains.get(called, []) if c != "(other)"] if called else []
+    for name, (called, own, _) in hlo.instrs.items():
+        chains = [c for c in hlo.chains.get(called, []) if c != "(other)"] if called else []
         # ties go to the chain met first (max over a set would break them by string hash, which
         # changes from run to run)
         out[name] = Counter(chains).most_common(1)[0][0] if chains else own
@@ -269,23 +290,9 @@ def top_kernels(hlo_path: str, csv_path: str, steps: int = 2, n: int = 25) -> li
     whose output is a reassembled [nv, B] array is the sign of recomputation that session 31's
     profile found in the mass-matrix solve (and that ``mass_ops="unrolled_barrier"`` removed)."""
     with gzip.open(hlo_path, "rt") as f:
-        text = f.read()
-    scopes = {_kernel_key(k): v for k, v in hlo_scopes(text).items()}
-    sizes: dict[str, int] = defaultdict(int)
-    launches: dict[str, tuple[str | None, str]] = {}
-    current = None
-    for line in text.splitlines():
-        m = _COMP.match(line)
-        if m and "=" not in line.split("{")[0]:
-            current = m.group(1)
-            continue
-        if current is not None and "=" in line:
-            sizes[current] += 1
-        im = _INSTR.match(line)
-        if im:
-            calls = _CALLS.search(line)
-            shape = line.split("=", 1)[1].split()[0]
-            launches[_kernel_key(im.group(1))] = (calls.group(1) if calls else None, shape)
+        hlo = _walk_hlo(f.read())
+    scopes = {_kernel_key(k): v for k, v in hlo_scopes(hlo).items()}
+    launches = {_kernel_key(k): (called, shape) for k, (called, _, shape) in hlo.instrs.items()}
     us: dict[str, float] = defaultdict(float)
     count: dict[str, int] = defaultdict(int)
     for r in _ncu_rows(csv_path):
@@ -299,7 +306,7 @@ def top_kernels(hlo_path: str, csv_path: str, steps: int = 2, n: int = 25) -> li
         called, shape = launches.get(key, (None, "?"))
         out.append(dict(kernel=key, us_per_step=us[key] / steps, share=us[key] / total,
                         launches_per_step=count[key] / steps, scope=scopes.get(key, "(library kernel)"),
-                        instructions=sizes.get(called, 0) if called else 0, shape=shape))  # fmt: skip
+                        instructions=hlo.sizes.get(called, 0) if called else 0, shape=shape))  # fmt: skip
     print(f"{'us/step':>8} {'share':>6} {'n/step':>6} {'scope':>36} {'instrs':>6}  kernel, output shape")
     for k in out:
         print(f"{k['us_per_step']:8.1f} {100 * k['share']:5.1f}% {k['launches_per_step']:6.1f} "

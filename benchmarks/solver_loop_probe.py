@@ -46,8 +46,7 @@ def build(cfg: scene.SceneConfig, batch: int, steps: int, seed: int):
     """(compiled rollout, initial batched data, compile s) for one variant: ``benchmarks/env.py``'s MJX
     rollout and random section commands, with the variant's solver loop."""
     model, index = scene.build_model(cfg)
-    lowered, make, lower_s = lower_mjx(model, batch, steps, cfg.solver_loop, cfg.mass_ops, cfg.scatters,
-                                       cfg.tree_scans)  # fmt: skip
+    lowered, make, lower_s = lower_mjx(model, batch, steps, cfg)
     exe, secs = _compile(lowered, lower_s)
     return exe, make(jnp.asarray(_commands(index, batch, seed), jnp.float32)), secs
 

@@ -203,9 +203,9 @@ def _scatters(kind: str, calls: list):
 @contextlib.contextmanager
 def _tree_scans(kind: str, calls: list):
     """While inside (``kind`` "barrier"), every tree level of MJX's ``scan.body_tree`` ends in an
-    ``optimization_barrier``: a level's results are then computed once and read by the next level and
-    by the reassembly, where otherwise XLA may fuse several levels into one loop fusion whose every
-    output element recomputes its body's ancestors (the pattern the mass-matrix barrier removed).
+    ``optimization_barrier``, so that the next level and the reassembly read a level's stored results
+    and no fusion can recompute a body's ancestors for every output element (the pattern that the
+    mass-matrix barrier, 1.2x on a GPU, was aimed at; here not measured on a GPU yet).
     ``calls`` gets "body_tree" each time a scan is traced. ``scan.flat`` (no levels) is untouched."""
     if resolve_tree_scans(kind) == "mjx":
         yield
@@ -339,8 +339,8 @@ __all__ = [
     "MASS_OPS",
     "SOLVER_LOOPS",
     "SCATTERS",
-    "resolve_mass_ops",
     "TREE_SCANS",
+    "resolve_mass_ops",
     "resolve_scatters",
     "resolve_tree_scans",
     "routines",

@@ -1,6 +1,7 @@
 """One MJX physics step with the scene's constraint solver (``solver_loop``), mass-matrix routines
-(``mass_ops``) and static-index scatters (``scatters``), swapped into MJX's pipeline while the step is
-traced.
+(``mass_ops``), static-index scatters (``scatters``), tree scans (``tree_scans``) and point Jacobians
+(``point_jacobians``: contact rows and applied forces from a static table by default,
+:mod:`.point_jacobians`), swapped into MJX's pipeline while the step is traced.
 
 ``solver_loop="exact"`` (default) replaces MJX's iterative solver by the exact contact-space solution of
 the same problem (:mod:`.contact_solver`; frictionless contacts only, which is all the scene has).
@@ -32,12 +33,14 @@ for a view whose ``lax.while_loop`` is the unrolled loop; the forward module's `
 whose ``solve`` is the exact one; ``smooth.factor_m``, ``smooth.solve_m`` and ``support.mul_m``; the
 scan module's ``jax`` for a view whose ``ops.segment_sum`` is the gathered one; ``smooth``'s ``math``
 and ``support`` for views with the gathered quaternion and ``make_m``; with ``tree_scans="barrier"``
-the scan module's ``body_tree``, for one whose per-level ``_nvmap`` ends in a barrier), and swapped
-back afterwards.
+the scan module's ``body_tree``, for one whose per-level ``_nvmap`` ends in a barrier; with
+``point_jacobians="table"`` ``constraint._efc_contact_frictionless`` and ``support.xfrc_accumulate``),
+and swapped back afterwards.
 This touches private MJX modules, so it is checked: if a step with constraint
 rows is traced and the replacement was never called (a changed MJX), the step raises instead of
 silently falling back; the pinned mujoco-mjx version is the one it was tested with.
-``solver_loop="while"`` is stock ``mjx.step``. ``"unrolled_all"`` also unrolls the line search's
+``solver_loop="while"`` is stock ``mjx.step``'s solver loop (and, with ``mass_ops="mjx"``,
+``point_jacobians="mjx"``, stock ``mjx.step``). ``"unrolled_all"`` also unrolls the line search's
 ``ls_iterations`` trips (MJX runs them as a ``scan`` of ``lax.cond``s, another XLA loop per solver
 iteration); equal on CPU to float32 rounding (at most 2.2e-8 rad after 40 steps: the straight-line
 code fuses differently); on one H100 it was 2% faster than ``"unrolled"`` on simple and no faster on
@@ -54,13 +57,14 @@ import jax
 import jax.numpy as jnp
 import mujoco
 from mujoco import mjx
+from mujoco.mjx._src import constraint as _mjx_constraint
 from mujoco.mjx._src import forward as _mjx_forward
 from mujoco.mjx._src import scan as _mjx_scan
 from mujoco.mjx._src import smooth, support
 from mujoco.mjx._src import solver as _mjx_solver
 
-from tamarl_jax.envs import contact_solver, mass_matrix, static_scatters
-from tamarl_jax.envs.scene_config import MASS_OPS, SCATTERS, SOLVER_LOOPS, TREE_SCANS
+from tamarl_jax.envs import contact_solver, mass_matrix, point_jacobians, static_scatters
+from tamarl_jax.envs.scene_config import MASS_OPS, POINT_JACOBIANS, SCATTERS, SOLVER_LOOPS, TREE_SCANS
 
 _HINGE = int(mujoco.mjtJoint.mjJNT_HINGE)
 _LOCK = threading.RLock()  # the swap is module-global: one trace at a time goes through it
@@ -202,11 +206,12 @@ def _scatters(kind: str, calls: list):
 
 @contextlib.contextmanager
 def _tree_scans(kind: str, calls: list):
-    """While inside (``kind`` "barrier"), every tree level of MJX's ``scan.body_tree`` ends in an
-    ``optimization_barrier``, so that the next level and the reassembly read a level's stored results
-    and no fusion can recompute a body's ancestors for every output element (the pattern that the
-    mass-matrix barrier, 1.2x on a GPU, was aimed at; here not measured on a GPU yet).
-    ``calls`` gets "body_tree" each time a scan is traced. ``scan.flat`` (no levels) is untouched."""
+    """While inside (``kind`` "barrier"), the inputs of MJX's ``scan.body_tree`` and each tree level's
+    results pass an ``optimization_barrier``, so that the levels and the reassembly read stored results
+    and no fusion can recompute a body's ancestors (or all bodies' inputs) for every output element (the
+    pattern that the mass-matrix barrier, 1.2x on a GPU, was aimed at; session 33 on one H100, levels
+    only: 1.03x). ``calls`` gets "body_tree" each time a scan is traced. ``scan.flat`` (no levels) is
+    untouched."""
     if resolve_tree_scans(kind) == "mjx":
         yield
         return
@@ -216,17 +221,47 @@ def _tree_scans(kind: str, calls: list):
     def nvmap(f, *args):
         return jax.lax.optimization_barrier(stock_nvmap(f, *args))
 
-    def body_tree(*args, **kwargs):
+    def body_tree(m, f, in_types, out_types, *args, **kwargs):
         calls.append("body_tree")
+        # the scanned inputs too: rne's per-body forces, computed for all bodies by one vmap, were
+        # fused into each level's gather and recomputed there (session 33's H100 profile)
+        # (traced arrays only: numpy inputs such as kinematics' joint types steer Python branches)
+        leaves, tree = jax.tree.flatten(args)
+        traced = [i for i, x in enumerate(leaves) if isinstance(x, jax.Array)]
+        fenced = jax.lax.optimization_barrier([leaves[i] for i in traced])
+        for i, x in zip(traced, fenced, strict=True):
+            leaves[i] = x
+        args = jax.tree.unflatten(tree, leaves)
         with _patched(_mjx_scan, _nvmap=nvmap):  # body_tree's one per-level vmap
-            return stock_tree(*args, **kwargs)
+            return stock_tree(m, f, in_types, out_types, *args, **kwargs)
 
     with _patched(_mjx_scan, body_tree=body_tree):
         yield
 
 
+@contextlib.contextmanager
+def _point_jacobians(kind: str, calls: list):
+    """While inside (``kind`` "table"), MJX's frictionless contact rows and applied body forces are
+    those of :mod:`.point_jacobians`; ``calls`` gets each one's name when it is traced."""
+    if resolve_point_jacobians(kind) == "mjx":
+        yield
+        return
+    rows = _counted(point_jacobians.efc_contact_frictionless, calls)
+    xfrc = _counted(point_jacobians.xfrc_accumulate, calls)
+    with _patched(_mjx_constraint, _efc_contact_frictionless=rows), _patched(support, xfrc_accumulate=xfrc):
+        yield
+
+
+def resolve_point_jacobians(kind: str) -> str:
+    """``kind``, checked."""
+    if kind not in POINT_JACOBIANS:
+        raise ValueError(f"point_jacobians must be one of {POINT_JACOBIANS}, got {kind!r}")
+    return kind
+
+
 def resolve_tree_scans(kind: str) -> str:
-    """``kind``, checked (no ``"auto"``: the barrier is not measured on a GPU yet)."""
+    """``kind``, checked (no ``"auto"``: levels-only, the barrier gave 1.03x on one H100; with the
+    inputs fenced too it is not measured on a GPU)."""
     if kind not in TREE_SCANS:
         raise ValueError(f"tree_scans must be one of {TREE_SCANS}, got {kind!r}")
     return kind
@@ -240,6 +275,7 @@ def routines(scene_cfg):
         _mass_ops(scene_cfg.mass_ops, []),
         _scatters(scene_cfg.scatters, []),
         _tree_scans(scene_cfg.tree_scans, []),
+        _point_jacobians(scene_cfg.point_jacobians, []),
     ):
         yield
 
@@ -266,23 +302,40 @@ def scene_step(model: mjx.Model, data: mjx.Data, scene_cfg) -> mjx.Data:
     """:func:`step` with the options of ``scene_cfg`` (a :class:`SceneConfig`): the one call every
     rollout uses, so that a new physics option reaches all of them."""
     return step(model, data, scene_cfg.solver_loop, scene_cfg.mass_ops, scene_cfg.scatters,
-                scene_cfg.tree_scans)  # fmt: skip
+                scene_cfg.tree_scans, scene_cfg.point_jacobians)  # fmt: skip
 
 
 def step(model: mjx.Model, data: mjx.Data, solver_loop: str = "exact", mass_ops: str = "auto",
-         scatters: str = "mjx", tree_scans: str = "mjx") -> mjx.Data:  # fmt: skip
+         scatters: str = "mjx", tree_scans: str = "mjx",
+         point_jacobians: str = "table") -> mjx.Data:  # fmt: skip
     """``mjx.step(model, data)``, with the solver loop as ``solver_loop`` says, MJX's sparse
-    mass-matrix routines as ``mass_ops`` says, its static-index scatters as ``scatters`` says and its
-    body-tree scans as ``tree_scans`` says (module doc)."""
+    mass-matrix routines as ``mass_ops`` says, its static-index scatters as ``scatters`` says, its
+    body-tree scans as ``tree_scans`` says and the point Jacobians of its contact rows and applied forces
+    as ``point_jacobians`` says (module doc)."""
     if solver_loop not in SOLVER_LOOPS:
         raise ValueError(f"solver_loop must be one of {SOLVER_LOOPS}, got {solver_loop!r}")
     mass_ops, scatters = resolve_mass_ops(mass_ops), resolve_scatters(scatters)
-    tree_scans = resolve_tree_scans(tree_scans)
+    tree_scans, point_jac = resolve_tree_scans(tree_scans), resolve_point_jacobians(point_jacobians)
     calls: list = []
     scatter_calls: list = []
     tree_calls: list = []
-    with _mass_ops(mass_ops, calls), _scatters(scatters, scatter_calls), _tree_scans(tree_scans, tree_calls):
+    jac_calls: list = []
+    with (
+        _mass_ops(mass_ops, calls),
+        _scatters(scatters, scatter_calls),
+        _tree_scans(tree_scans, tree_calls),
+        _point_jacobians(point_jac, jac_calls),
+    ):
         out = _step(model, data, solver_loop)
+    if point_jac == "table":
+        want = {"xfrc_accumulate"} | (
+            {"efc_contact_frictionless"} if (data._impl.contact.dim == 1).any() else set()
+        )
+        if missing := want - set(jac_calls):
+            raise RuntimeError(
+                f"point_jacobians='table': MJX's step did not call {sorted(missing)} while tracing (a "
+                "mujoco-mjx other than the pinned one?); use point_jacobians='mjx'"
+            )
     if tree_scans == "barrier" and not tree_calls:
         raise RuntimeError(
             "tree_scans='barrier': MJX's step did not call scan.body_tree while tracing (a mujoco-mjx other "
@@ -337,10 +390,12 @@ def _step(model: mjx.Model, data: mjx.Data, solver_loop: str) -> mjx.Data:
 
 __all__ = [
     "MASS_OPS",
+    "POINT_JACOBIANS",
     "SOLVER_LOOPS",
     "SCATTERS",
     "TREE_SCANS",
     "resolve_mass_ops",
+    "resolve_point_jacobians",
     "resolve_scatters",
     "resolve_tree_scans",
     "routines",

@@ -53,8 +53,10 @@ on the 2-core CPU (batch 32, physics steps/s; numbers moved by ~10% with machine
   (``benchmarks/contact_solver_probe.py``). With MJX's sparse M routines written out per environment
   (``mass_ops``, :mod:`.mass_matrix`, on a GPU by default) it ran on one H100 at batch 16384 at 2.99M
   physics steps/s on simple (CG-3: 1.94M) and 0.83M on complex (CG-3: 0.68M), and with the GPU
-  default's barrier 3.74M and 1.15M on one H200 (session 32); on the 2-core CPU, with MJX's routines,
-  7.9k against 7.2k (simple, batch 128). ``"unrolled"`` is MJX's CG (3 iterations)
+  default's barrier 3.74M and 1.15M on one H200 (session 32), and with the contact rows' and applied
+  forces' point Jacobians from a static table (``point_jacobians``, :mod:`.point_jacobians`, the default)
+  4.46M on simple on one H200 (session 33); on the 2-core CPU, with MJX's routines, 7.9k against 7.2k
+  (simple, batch 128). ``"unrolled"`` is MJX's CG (3 iterations)
   with its while loop traced in straight-line code, the same computation as stock (bit-identical on
   CPU); on one H100 1.97M against stock's 1.22M physics steps/s on simple. CG-3 had been chosen over
   Newton on the CPU (complex 2.5k steps/s with Newton-1 -> 3.3k, simple 8.1k -> 10.4k; Newton forms

@@ -32,6 +32,8 @@ SOLVER_LOOPS = ("unrolled", "unrolled_all", "while", "exact")  # how .physics.st
 MASS_OPS = ("auto", "mjx", "unrolled", "unrolled_barrier")  # MJX's sparse M routines (.mass_matrix)
 SCATTERS = ("mjx", "gather")  # MJX's static-index scatters, or gathers (.static_scatters)
 TREE_SCANS = ("mjx", "barrier")  # MJX's body-tree scans as they are, or with a barrier after each level
+# the point Jacobians of contact rows and applied body forces: MJX's tree scans, or a static table
+POINT_JACOBIANS = ("mjx", "table")
 
 
 @dataclass(frozen=True)
@@ -143,10 +145,17 @@ class SceneConfig:
     # CPU (benchmarks/RESULTS.md, sessions 28-29), kept for the record and for other GPUs
     scatters: str = "mjx"
     # MJX's body-tree scans (kinematics, com_pos, crb, com_vel, rne): "mjx" (default) as they are;
-    # "barrier" ends each tree level in an optimization_barrier (.physics; the same arithmetic), so that
-    # no fusion recomputes a body's ancestors (session 31's profile: a 1,070-instruction com_vel fusion
-    # writing the reassembled [60, B] output); not measured on a GPU yet, so not the default
+    # "barrier" fences their inputs and each tree level with an optimization_barrier (.physics; the same
+    # arithmetic), so that no fusion recomputes a body's ancestors (session 31's profile: a
+    # 1,048-instruction com_vel fusion writing the reassembled [60, B] output); levels only: 1.03x on
+    # one H100 (session 33), not the default
     tree_scans: str = "mjx"
+    # the point Jacobians of MJX's frictionless contact rows and applied body forces: "table" (default)
+    # from a static moving-DoF table, the contacts' normal row alone (.point_jacobians; the same values
+    # to float rounding; simple: 1.19x on one H200, and on the 2-core CPU 1.14x and 1.75x in two noisy
+    # runs with 12-19% less compile time, session 33); "mjx" as MJX has them (a tree scan per point for
+    # the DoFs that move its body, full [nv, 3] Jacobians, the whole contact frame applied)
+    point_jacobians: str = "table"
     jacobian: str = "auto"  # dense | sparse | auto (MJX: sparse when nv >= 60)
     eulerdamp: bool = True  # implicit joint damping in Euler (one more factorization of M per step)
     gravity: float = 0.0  # m/s^2; arms are taken as gravity-compensated (see module doc)
@@ -185,6 +194,10 @@ class SceneConfig:
             raise ValueError(f"scatters must be one of {SCATTERS}, got {self.scatters!r}")
         if self.tree_scans not in TREE_SCANS:
             raise ValueError(f"tree_scans must be one of {TREE_SCANS}, got {self.tree_scans!r}")
+        if self.point_jacobians not in POINT_JACOBIANS:
+            raise ValueError(
+                f"point_jacobians must be one of {POINT_JACOBIANS}, got {self.point_jacobians!r}"
+            )
         if not (isinstance(self.obstacle_shift, int | float) and 0 <= self.obstacle_shift < math.inf):
             raise ValueError(f"obstacle_shift must be a finite number >= 0, got {self.obstacle_shift!r}")
 

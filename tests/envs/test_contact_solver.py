@@ -18,7 +18,7 @@ from mujoco.mjx._src import forward as mjx_forward
 from mujoco.mjx._src import smooth, support
 from mujoco.mjx._src import solver as mjx_solver
 
-from tamarl_jax.envs import contact_solver, mass_matrix, physics, scene, static_scatters
+from tamarl_jax.envs import contact_solver, mass_matrix, physics, point_jacobians, scene, static_scatters
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
 from contact_solver_probe import brute_force_lcp  # noqa: E402  (float64 search over active sets)
@@ -96,6 +96,17 @@ def pressing_states():
     return mx, d
 
 
+@pytest.fixture(scope="module")
+def tiny_sparse():
+    """``tiny`` with arm-obstacle contacts and MJX's sparse M layout: the options' tracing checks need a
+    sparse model with contact rows, not simple's size (each trace of simple's step takes ~10 s)."""
+    cfg = scene.make_scene_config("tiny", arm_obstacle_contacts=True, jacobian="sparse")
+    m, _ = scene.build_model(cfg)
+    mx = mjx.put_model(m)
+    assert support.is_sparse(mx) and (mjx.make_data(mx)._impl.contact.dim == 1).any()
+    return mx
+
+
 def test_exact_solver_is_the_lcp_optimum_and_the_converged_cg_answer(pressing_states):
     mx, d = pressing_states
     exact = jax.jit(jax.vmap(lambda y: contact_solver.solve(mx, y)))(d)
@@ -156,8 +167,8 @@ def test_straight_line_mass_matrix_routines_equal_mjx_and_float64(pressing_state
         np.testing.assert_allclose(s[k], want, rtol=0, atol=1e-4 * np.abs(want).max())
 
 
-def test_unrolled_mass_ops_are_traced_or_the_step_fails(pressing_states, monkeypatch):
-    mx, _ = pressing_states
+def test_unrolled_mass_ops_are_traced_or_the_step_fails(tiny_sparse, monkeypatch):
+    mx = tiny_sparse
     d = mjx.make_data(mx)
     for kind in ("unrolled", "unrolled_barrier"):
         jax.eval_shape(lambda dd, kind=kind: physics.step(mx, dd, "exact", kind), d)
@@ -240,8 +251,8 @@ def test_gathered_static_scatters_equal_mjx_and_float64(pressing_states):
         np.testing.assert_allclose(ours[2][k], want, rtol=1e-5, atol=1e-6 * np.abs(want).max())
 
 
-def test_gathered_static_scatters_are_traced_or_the_step_fails(pressing_states, monkeypatch):
-    mx, _ = pressing_states
+def test_gathered_static_scatters_are_traced_or_the_step_fails(tiny_sparse, monkeypatch):
+    mx = tiny_sparse
     d = mjx.make_data(mx)
     jax.eval_shape(lambda dd: physics.step(mx, dd, "exact", "mjx", "gather"), d)
     monkeypatch.setattr(physics, "_scatters", lambda kind, calls: contextlib.nullcontext())
@@ -258,10 +269,14 @@ def _tree_routines(mx, y):
                 crb=y._impl.crb, cvel=y.cvel, cdof_dot=y.cdof_dot, qfrc_bias=y.qfrc_bias)  # fmt: skip
 
 
-def test_tree_scan_barriers_change_no_value(pressing_states):
-    """tree_scans='barrier' ends every level of the tree scans in an optimization_barrier: where XLA may
-    fuse changes, the arithmetic does not."""
-    mx, d = pressing_states
+def test_tree_scan_barriers_change_no_value(tiny_sparse):
+    """tree_scans='barrier' fences the tree scans' inputs and every level's results with an
+    optimization_barrier: where XLA may fuse changes, the arithmetic does not (random joint states)."""
+    mx = tiny_sparse
+    rng = np.random.default_rng(6)
+    q = jnp.asarray(rng.uniform(-1, 1, (BATCH, mx.nq)), jnp.float32)
+    v = jnp.asarray(rng.normal(size=(BATCH, mx.nv)), jnp.float32)
+    d = jax.vmap(lambda a, b: mjx.make_data(mx).replace(qpos=a, qvel=b))(q, v)
     ref = jax.jit(jax.vmap(lambda y: _tree_routines(mx, y)))(d)
     calls: list = []
     with physics._tree_scans("barrier", calls):
@@ -280,8 +295,8 @@ def test_tree_scan_barriers_change_no_value(pressing_states):
         np.testing.assert_allclose(o, r, rtol=1e-6, atol=1e-6 * np.abs(r).max(), err_msg=name)
 
 
-def test_tree_scan_barriers_are_traced_or_the_step_fails(pressing_states, monkeypatch):
-    mx, _ = pressing_states
+def test_tree_scan_barriers_are_traced_or_the_step_fails(tiny_sparse, monkeypatch):
+    mx = tiny_sparse
     d = mjx.make_data(mx)
     jax.eval_shape(lambda dd: physics.step(mx, dd, "exact", "mjx", "mjx", "barrier"), d)
     monkeypatch.setattr(physics, "_tree_scans", lambda kind, calls: contextlib.nullcontext())
@@ -324,3 +339,60 @@ def test_env_counts_unsettled_contact_solves_per_substep(monkeypatch):
     stepped = jax.jit(env.step)(s, a)  # traced while the patch holds
     assert stepped.metrics["unsettled"].shape == ()
     assert float(stepped.metrics["unsettled"]) == env.cfg.scene.substeps
+
+
+def test_table_point_jacobians_match_mjx_and_float64_mujoco(pressing_states):
+    """point_jacobians='table': the rows of MJX's frictionless contacts and its generalised force of
+    random xfrc_applied; the rows' Jacobian also that of MuJoCo's own mj_jac in float64 (an
+    independent reference: C's point Jacobians of both bodies)."""
+    import mujoco
+    from mujoco.mjx._src import constraint
+
+    mx, d = pressing_states
+    xfrc = np.random.default_rng(7).normal(size=(BATCH, mx.nbody, 6)).astype(np.float32)
+    d = d.replace(xfrc_applied=jnp.asarray(xfrc))
+    ref = jax.jit(jax.vmap(lambda y: constraint._efc_contact_frictionless(mx, y)))(d)
+    ours = jax.jit(jax.vmap(lambda y: point_jacobians.efc_contact_frictionless(mx, y)))(d)
+    for name in ("J", "pos_aref", "pos_imp", "invweight", "solref", "solimp", "margin", "frictionloss"):
+        r, o = np.asarray(getattr(ref, name)), np.asarray(getattr(ours, name))
+        np.testing.assert_allclose(o, r, rtol=1e-5, atol=1e-6 * (1 + np.abs(r).max()), err_msg=name)
+    q_ref = np.asarray(jax.jit(jax.vmap(lambda y: support.xfrc_accumulate(mx, y)))(d))
+    q = np.asarray(jax.jit(jax.vmap(lambda y: point_jacobians.xfrc_accumulate(mx, y)))(d))
+    np.testing.assert_allclose(q, q_ref, rtol=0, atol=1e-5 * np.abs(q_ref).max())
+    m, _ = scene.build_model(scene.make_scene_config("simple"))
+    md = mujoco.MjData(m)
+    con, jac = d._impl.contact, np.asarray(ours.J)
+    live = 0
+    for k in range(BATCH):
+        md.qpos[:] = np.asarray(d.qpos[k], np.float64)
+        mujoco.mj_kinematics(m, md)
+        mujoco.mj_comPos(m, md)
+        want_q = np.zeros(m.nv)
+        for b in range(1, m.nbody):
+            mujoco.mj_applyFT(m, md, xfrc[k, b, :3].astype(np.float64), xfrc[k, b, 3:].astype(np.float64),
+                              md.xipos[b], b, want_q)  # fmt: skip
+        np.testing.assert_allclose(q[k], want_q, rtol=0, atol=2e-5 * np.abs(want_q).max())
+        for c in range(jac.shape[1]):
+            if not float(con.dist[k, c]) - float(con.includemargin[k, c]) < 0:
+                assert not jac[k, c].any()  # inactive rows are zero, as MJX's
+                continue
+            live += 1
+            point, normal = np.asarray(con.pos[k, c], np.float64), np.asarray(con.frame[k, c, 0], np.float64)
+            rows = []
+            for g in np.asarray(con.geom[k, c]):
+                jp = np.zeros((3, m.nv))
+                mujoco.mj_jac(m, md, jp, None, point, int(m.geom_bodyid[g]))
+                rows.append(normal @ jp)
+            want = rows[1] - rows[0]
+            np.testing.assert_allclose(jac[k, c], want, rtol=0, atol=2e-5 * (1 + np.abs(want).max()))
+    assert live >= BATCH  # live contacts were compared, not only zeros
+
+
+def test_table_point_jacobians_are_traced_or_the_step_fails(tiny_sparse, monkeypatch):
+    mx = tiny_sparse
+    d = mjx.make_data(mx)
+    jax.eval_shape(lambda dd: physics.step(mx, dd, "exact", "mjx", "mjx", "mjx", "table"), d)
+    monkeypatch.setattr(physics, "_point_jacobians", lambda kind, calls: contextlib.nullcontext())
+    want = r"point_jacobians='table'.*did not call \['efc_contact_frictionless', 'xfrc_accumulate'\]"
+    with pytest.raises(RuntimeError, match=want):
+        jax.eval_shape(lambda dd: physics.step(mx, dd, "exact", "mjx", "mjx", "mjx", "table"), d)

@@ -113,6 +113,11 @@ def test_unknown_solver_loop_is_rejected(contact_model):
         physics.step(mx, mjx.make_data(mx), "exact", "mjx", "mjx", "fenced")
     with pytest.raises(ValueError, match="tree_scans must be one of"):
         scene.make_scene_config("simple", tree_scans="auto")  # no platform choice until it is measured
+    with pytest.raises(ValueError, match="point_jacobians must be one of"):
+        physics.step(mx, mjx.make_data(mx), "exact", "mjx", "mjx", "mjx", "direct")
+    with pytest.raises(ValueError, match="point_jacobians must be one of"):
+        scene.make_scene_config("simple", point_jacobians="scan")
+    assert scene.make_scene_config("simple").point_jacobians == "table"  # the default (faster on CPU and GPU)
 
 
 def test_gathered_scatters_are_installed_only_while_inside_and_auto_is_not_an_option():

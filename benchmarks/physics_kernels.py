@@ -190,7 +190,8 @@ def run(args) -> dict:
     out = dict(device=f"{dev.platform}:{dev.device_kind}", jax=jax.__version__, scenario=args.scenario,
                batch=args.batch, steps=args.steps, warm=args.warm, solver_loop=cfg.solver_loop,
                mass_ops=physics.resolve_mass_ops(cfg.mass_ops),
-               scatters=cfg.scatters, tree_scans=cfg.tree_scans, compile_s=compile_s, call_s=wall,
+               scatters=cfg.scatters, tree_scans=cfg.tree_scans, point_jacobians=cfg.point_jacobians,
+               compile_s=compile_s, call_s=wall,
                us_per_env_step=wall / (args.steps * args.batch) * 1e6, profiled_region=profiled,
                profiler=prof[2] if prof else None, profiler_rc=[started, stopped])  # fmt: skip
     print(f"# {out}", file=sys.stderr, flush=True)  # stdout is ncu's CSV
@@ -208,6 +209,7 @@ _INSTR = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*?\b(" + _KERNEL_OPS + r"
 _OPNAME = re.compile(r'op_name="([^"]*)"')
 _COMP = re.compile(r"^\s*(?:ENTRY\s+)?%?([\w.\-]+)\s.*\{\s*$")
 _CALLS = re.compile(r"calls=%?([\w.\-]+)")
+_COMMENT = re.compile(r"/\*.*?\*/")
 
 
 def scope_chain(op_name: str) -> str:
@@ -234,7 +236,9 @@ def _walk_hlo(text: str) -> _Hlo:
     current = None
     for line in text.splitlines():
         m = _COMP.match(line)
-        if m and "=" not in line.split("{")[0]:
+        # a computation's header has no "=" before its body's "{" (the /*index=N*/ comments of a long
+        # parameter list aside: missing those put every fusion of 6+ parameters into the one before)
+        if m and "=" not in _COMMENT.sub("", line).split("{")[0]:
             current = m.group(1)
             continue
         op = _OPNAME.search(line)

@@ -134,7 +134,8 @@ def main(argv=None) -> dict:
     active = int((np.asarray(d0._impl.contact.dist) < 0).sum(-1).max()) if d0._impl.contact.dist.size else 0
     print(f"# {device}, jax {jax.__version__}, {args.scenario} (nv {model.nv}), batch {args.batch}, "
           f"{args.steps} trips per call, best of {args.repeats}; solver_loop {cfg.solver_loop}, mass_ops "
-          f"{cfg.mass_ops}, scatters {cfg.scatters}, tree_scans {cfg.tree_scans}, overrides "
+          f"{cfg.mass_ops}, scatters {cfg.scatters}, tree_scans {cfg.tree_scans}, point_jacobians "
+          f"{cfg.point_jacobians}, overrides "
           f"{over}; state after {args.warm} steps, up to {active} active contacts per environment",
           flush=True)  # fmt: skip
     print(f"{'phase':>50} {'compile s':>9} {'prefix us/step':>14} {'phase us/step':>13} {'share':>6}")

@@ -64,6 +64,7 @@ from flax import struct
 from jax import lax
 from mujoco import mjx
 
+from tamarl_jax.batching import as_batched
 from tamarl_jax.envs import contact_solver, observations, physics
 from tamarl_jax.envs import coordinator as co
 from tamarl_jax.envs.config import EnvConfig, make_env_config
@@ -462,7 +463,8 @@ class MultiArmEnv:
             d, n = physics.scene_step(mx, carry[0], cfg.scene), carry[1]
             return d, (n + contact_solver.unsettled(mx, d)) if loop == "exact" else n
 
-        data, unsettled = lax.fori_loop(0, cfg.scene.substeps, substep, (data, jnp.zeros((), jnp.int32)))
+        carry = as_batched((data, jnp.zeros((), jnp.int32)))  # the body batched once (tamarl_jax.batching)
+        data, unsettled = lax.fori_loop(0, cfg.scene.substeps, substep, carry)
         if cfg.refresh_kinematics:
             data = mjx.kinematics(self.mjx_model, data)
 

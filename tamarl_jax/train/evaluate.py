@@ -11,6 +11,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from tamarl_jax.batching import as_batched
 from tamarl_jax.envs.env import MultiArmEnv
 from tamarl_jax.train.learner import Learner
 from tamarl_jax.train.loop import EPISODE_KEYS
@@ -35,9 +36,8 @@ def make_evaluate(env: MultiArmEnv, learner: Learner, num_episodes: int, determi
             captured = {m: jnp.where(first, es.metrics[m], captured[m]) for m in captured}
             return (es, captured, seen | first), None
 
-        (_, captured, seen), _ = jax.lax.scan(
-            body, (es, empty, jnp.zeros((num_episodes,), bool)), jax.random.split(k_run, steps)
-        )
+        carry = as_batched((es, empty, jnp.zeros((num_episodes,), bool)))  # (tamarl_jax.batching)
+        (_, captured, seen), _ = jax.lax.scan(body, carry, jax.random.split(k_run, steps))
         return {**captured, "ended": seen.astype(jnp.float32)}
 
     return evaluate

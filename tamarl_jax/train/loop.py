@@ -32,6 +32,7 @@ from flax import struct
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from tamarl_jax.batching import as_batched, is_floating
 from tamarl_jax.envs.env import MultiArmEnv
 from tamarl_jax.train.learner import Learner
 
@@ -143,6 +144,13 @@ class TrainLoop:
 
     def run(self, runner: Runner, num_updates: int):
         """``num_updates`` updates in one ``lax.scan``; metrics stacked ``[num_updates]``."""
+        # Under vmap over seeds of a runner made inside it (``vmap(train)``: its constant leaves are
+        # unbatched), the environment state and the learner's floating-point state (its data) are
+        # batched from the start, so the update body is batched once or twice instead of 5 times or
+        # more (tamarl_jax.batching). The learner's counters stay as they come, so that a cond on one
+        # (MADDPG's policy delay) stays a branch where it was one. (The trainer's runner comes from
+        # lax.map, every leaf batched already.)
+        runner = runner.replace(env=as_batched(runner.env), learner=as_batched(runner.learner, is_floating))
         return jax.lax.scan(self._update, runner, None, length=num_updates)
 
     def train(self, key, num_updates: int):

@@ -9,6 +9,16 @@ environment, the flag also reaches the subprocesses (the sharded run, the notebo
 off-policy end-to-end runs and the JaxMARL learning check execute for half a minute or more: they
 compile at level 1 explicitly (``tests/train/compile_levels.py``, where the measurements are).
 
+They also compile with XLA's older CPU loop emitters (``--xla_cpu_use_fusion_emitters=false``, a
+flag of the pinned jaxlib 0.10.2): the MLIR fusion emitters that are its default took twice as long to
+compile the same programs. Measured on the AMD EPYC 2-core VM (2026-12-25, a cold cache each time,
+``jit(vmap(env.step))`` of ``tiny`` with active safety and the learned coordinator, batch 8, level 0):
+XLA compile 4.6-5.1 s against 7.8-9.1 s (four runs each), and a call 3.7-5.1 ms against 5.4-9.2 ms;
+``simple``'s step 12.9-17.2 s against 15.3-20.3 s. The whole suite spent 631 s in XLA compiles
+against 877 s and took 9 min 6 s against 10 min 40 s (pytest alone, back to back). Rounding differs
+from the default emitters (test_physics says by how much); the long-running programs of
+``train/compile_levels.py`` switch the fusion emitters back on.
+
 ``import tamarl_jax`` next: it adds the CPU XLA flag that MJX rollouts need on small CPUs. The
 compilation cache lives in the repo's ignored ``.cache/jax`` (the Makefile sets the same path),
 so a second ``make test`` skips most compiles.
@@ -17,8 +27,9 @@ so a second ``make test`` skips most compiles.
 import os
 from pathlib import Path
 
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
+for _flag in ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false"):
+    if _flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_flag}".strip()
 
 import tamarl_jax  # noqa: E402, F401  (sets XLA flags before jax starts)
 

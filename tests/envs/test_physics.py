@@ -48,12 +48,14 @@ def test_unrolled_solver_equals_mjx_step_while_arms_press_on_the_casing(contact_
     cmd = (rng.uniform(-1, 1, (BATCH,) + idx.command_limit.shape) * idx.command_limit).astype(np.float32)
     d_while, depth_while = _rollout(mx, idx, cmd, "while")
     assert (depth_while < 0).sum() >= STEPS // 4  # contacts are active: the solver has work to do
-    # the same computation. "unrolled": on CPU XLA emits the same arithmetic, so the states are
-    # bit-identical; "unrolled_all": the straight-line line search fuses differently, so rounding
-    # differs (measured: 7 of 128 joint positions apart after the 40 steps, at most 1.3e-7 rad; joint
-    # velocities at most 7.4e-6 rad/s). On a GPU both differ by rounding; benchmarks/solver_loop_probe.py
-    # measures how far that carries.
-    for loop, atol in (("unrolled", 0.0), ("unrolled_all", 1e-6)):
+    # the same computation, up to float rounding: XLA fuses the unrolled loops differently. With the
+    # suite's older CPU loop emitters (tests/conftest.py), measured after the 40 steps (2026-12-25):
+    # 10 of 128 joint positions apart for each, at most 1.5e-7 rad ("unrolled") and 4.2e-7 rad
+    # ("unrolled_all"), joint velocities at most 3.0e-6 and 3.9e-6 rad/s, the deepest contact at most
+    # 2.5e-7 m. (With XLA's default fusion emitters "unrolled" was bit-identical and "unrolled_all" at
+    # most 1.3e-7 rad apart.) On a GPU both differ by rounding; benchmarks/solver_loop_probe.py measures
+    # how far that carries.
+    for loop, atol in (("unrolled", 1e-6), ("unrolled_all", 1e-6)):
         d_unrolled, depth_unrolled = _rollout(mx, idx, cmd, loop)
         np.testing.assert_allclose(d_unrolled.qpos, d_while.qpos, rtol=0, atol=atol, err_msg=loop)
         np.testing.assert_allclose(d_unrolled.qvel, d_while.qvel, rtol=0, atol=100 * atol, err_msg=loop)

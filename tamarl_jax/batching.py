@@ -3,11 +3,13 @@
 Under ``vmap``, ``lax.scan`` (and ``fori_loop``) must know which carry leaves are batched before it
 batches its body. A leaf that starts unbatched (a constant: a zero counter, an optimiser step count,
 an empty replay pool) and that the body makes batched has the batching rule batch the whole body again,
-once per round of such promotions. For ``vmap(train)`` over seeds this re-batched the update body
-(rollout, environment step, learner update) 5 times instead of once (``tiny`` TA-MAPPO, jax 0.10.2),
-and ``vmap(env.step)`` its physics substep twice. ``as_batched`` broadcasts the unbatched leaves at
-every enclosing ``vmap`` level at which some leaf of the tree is batched (a level that maps none of
-them never sees the call), so the body is batched once. Outside ``vmap`` it is the identity.
+once per round of such promotions. For ``vmap(train)`` over seeds of ``tiny`` TA-MAPPO, MASAC or
+MADDPG, bodies of over 2000 equations (the update with its rollout, the environment's substep) were
+batched 14 times, 4 with ``as_batched``; ``vmap(env.step)`` batched its physics substep twice, now once
+(jax 0.10.2; ``benchmarks/trace.py`` counts them: 30-45% less tracing of such a training run).
+``as_batched`` broadcasts the unbatched leaves at every enclosing ``vmap`` level at which some leaf
+of the tree is batched (a level that maps none of them never sees the call), so the body is batched
+once per level. Outside ``vmap`` it is the identity.
 """
 
 from __future__ import annotations

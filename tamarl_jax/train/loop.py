@@ -146,8 +146,8 @@ class TrainLoop:
         """``num_updates`` updates in one ``lax.scan``; metrics stacked ``[num_updates]``."""
         # Under vmap over seeds of a runner made inside it (``vmap(train)``: its constant leaves are
         # unbatched), the environment state and the learner's floating-point state (its data) are
-        # batched from the start, so the update body is batched once or twice instead of 5 times or
-        # more (tamarl_jax.batching). The learner's counters stay as they come, so that a cond on one
+        # batched from the start, so that vmap batches the large loop bodies 4 times instead of 14
+        # (tiny; tamarl_jax.batching). The learner's counters stay as they come, so that a cond on one
         # (MADDPG's policy delay) stays a branch where it was one. (The trainer's runner comes from
         # lax.map, every leaf batched already.)
         runner = runner.replace(env=as_batched(runner.env), learner=as_batched(runner.learner, is_floating))

@@ -189,6 +189,10 @@ def build_maddpg(cfg: MADDPGConfig, env: MultiArmEnv) -> tuple[Learner, dict]:
         def hold(actor):
             return actor, jnp.zeros(()), jnp.zeros(())
 
+        # A branch only where ``grad_steps`` is unbatched over seeds (vmap(loop.train)). In the trainer's
+        # chunk every runner leaf is batched (trainer.Compiled.init), so vmap turns this cond into a
+        # select that computes the actor step at every critic step (jaxpr of tiny MADDPG: 1 cond in the
+        # chunk against 3 in vmap(train), session 35). Not measured on a GPU.
         actor, a_loss, at_bound = jax.lax.cond(fire, actor_step, hold, state.actor)
         online = {"actor": actor.params, "critic": critic.params}
         target = op.update_target(state.target, online, step, cfg, fire=fire)

@@ -53,8 +53,10 @@ def test_unrolled_solver_equals_mjx_step_while_arms_press_on_the_casing(contact_
     # 10 of 128 joint positions apart for each, at most 1.5e-7 rad ("unrolled") and 4.2e-7 rad
     # ("unrolled_all"), joint velocities at most 3.0e-6 and 3.9e-6 rad/s, the deepest contact at most
     # 2.5e-7 m. (With XLA's default fusion emitters "unrolled" was bit-identical and "unrolled_all" at
-    # most 1.3e-7 rad apart.) On a GPU both differ by rounding; benchmarks/solver_loop_probe.py measures
-    # how far that carries.
+    # most 1.3e-7 rad apart.) One CG iteration fewer (2 instead of 3, both under the while loop) moves
+    # the joint positions by up to 5.7e-4 rad, the velocities by 1.1e-2 rad/s and the deepest contact
+    # by 5.8e-3 m: far outside these tolerances. On a GPU both differ by rounding;
+    # benchmarks/solver_loop_probe.py measures how far that carries.
     for loop, atol in (("unrolled", 1e-6), ("unrolled_all", 1e-6)):
         d_unrolled, depth_unrolled = _rollout(mx, idx, cmd, loop)
         np.testing.assert_allclose(d_unrolled.qpos, d_while.qpos, rtol=0, atol=atol, err_msg=loop)

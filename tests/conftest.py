@@ -13,7 +13,7 @@ They also compile with XLA's older CPU loop emitters (``--xla_cpu_use_fusion_emi
 flag of the pinned jaxlib 0.10.2): the MLIR fusion emitters that are its default took twice as long to
 compile the same programs. Measured on the AMD EPYC 2-core VM (2026-12-25, a cold cache each time,
 ``jit(vmap(env.step))`` of ``tiny`` with active safety and the learned coordinator, batch 8, level 0):
-XLA compile 4.6-5.1 s against 7.8-9.1 s (four runs each), and a call 3.7-5.1 ms against 5.4-9.2 ms;
+XLA compile 3.7-5.1 s against 7.8-9.1 s (four runs each), and a call 3.7-5.1 ms against 6.0-9.2 ms;
 ``simple``'s step 12.9-17.2 s against 15.3-20.3 s. The whole suite spent 631 s in XLA compiles
 against 877 s and took 9 min 6 s against 10 min 40 s (pytest alone, back to back). Rounding differs
 from the default emitters (test_physics says by how much); the long-running programs of

@@ -6,7 +6,7 @@ an empty replay pool) and that the body makes batched has the batching rule batc
 once per round of such promotions. For ``vmap(train)`` over seeds of ``tiny`` TA-MAPPO, MASAC or
 MADDPG, bodies of over 2000 equations (the update with its rollout, the environment's substep) were
 batched 14 times, 4 with ``as_batched``; ``vmap(env.step)`` batched its physics substep twice, now once
-(jax 0.10.2; ``benchmarks/trace.py`` counts them: 30-45% less tracing of such a training run).
+(jax 0.10.2; ``benchmarks/trace.py`` counts them: 30-37% less tracing of such a training run).
 ``as_batched`` broadcasts the unbatched leaves at every enclosing ``vmap`` level at which some leaf
 of the tree is batched (a level that maps none of them never sees the call), so the body is batched
 once per level. Outside ``vmap`` it is the identity.
